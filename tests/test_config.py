@@ -294,7 +294,18 @@ class TestVehicleProblems:
         """A file with only a kind reports every section as missing."""
         path = write(tmp_path, 'kind = "vehicle"\n')
         assert set(problems_of(path)) == {"airframe", "mounting", "camera", "radar", "avoidance",
-                                          "braking", "tracker"}
+                                          "braking", "tracker", "sensing"}
+
+    def test_sensing_policy_choices(self, tmp_path: Path) -> None:
+        """A sensor-loss policy outside the choices is named with them; resume must come
+        before the blind limit."""
+        path = write(tmp_path, edit(edit(VEHICLE_TEXT, 'radar_lost = "hold"',
+                                         'radar_lost = "ignore"'),
+                                    "resume_after_s = 1.0", "resume_after_s = 200.0"))
+        problems = problems_of(path)
+        assert set(problems) == {"sensing.radar_lost", "sensing.resume_after_s"}
+        assert '"hold" or "hold_for_operator"' in problems["sensing.radar_lost"]
+        assert "sensing.max_blind_s" in problems["sensing.resume_after_s"]
 
     def test_unknown_protocol(self, tmp_path: Path) -> None:
         """A radar protocol outside the decoder names is rejected with the choices."""
@@ -458,7 +469,7 @@ class TestFileProblems:
         path = write(tmp_path, 'kind = "vehicle"\n')
         with pytest.raises(ConfigError) as info:
             load_vehicle(path)
-        assert str(info.value).splitlines()[0] == f"{path}: 7 problem(s)"
+        assert str(info.value).splitlines()[0] == f"{path}: 8 problem(s)"
         assert f"  {path}: radar: missing required key" in str(info.value)
 
 

@@ -1,12 +1,12 @@
 """``avoidd run`` (the daemon's main job) and ``avoidd sim-run`` (the same against the simulator).
 
 ``avoidd run --vehicle V.toml --field F.toml --connect URL [--progress FILE] [--metrics FILE]``
-plans the coverage route of the field (§2.6), connects to PX4 through MAVSDK and flies the
-spray run (:class:`avoidd.flight.spray_run.SprayRun`): preflight, arm, takeoff, the rows with
-the pump, land. **Sensors are not wired in yet**: the run accepts obstacles only from the
-internal API (``SprayRun.report_obstacle``, which the fusion loop will call), so on a real
-vehicle it flies the route and avoids nothing on its own. It says so in ``--help`` and prints a
-warning at start.
+plans the coverage route of the field (§2.6), opens the radar and the camera of the vehicle
+file, connects to PX4 through MAVSDK, waits for the sensors to deliver and flies the spray run
+(:class:`avoidd.flight.spray_run.SprayRun`): preflight, arm, takeoff, the rows with the pump,
+land, avoiding what the radar and the camera find (:func:`avoidd.service.fly_field`, the
+composition root: fusion §2.2, contours §2.3, tracker, planner §2.4). A sensor that cannot be
+opened or delivers nothing at start refuses the run (exit 2).
 
 ``avoidd sim-run --field F.toml [--obstacle N,E,WIDTH ...]`` starts :mod:`sitl.vehicle` at
 ``--speed-factor`` with the obstacles as ground truth, reports them to the run as if the
@@ -15,9 +15,9 @@ flies; the metrics JSON then carries the simulator's ground-truth closest approa
 
 SIGTERM and SIGINT cancel the run, which leaves the vehicle in Hold if airborne (logged as
 ``run.shutdown``). Exit status: 0 the run completed and landed; 3 the vehicle was handed to
-the operator (held in the air: no path, avoidance watchdog; or the link was lost); 1 stopped by
-a signal or an error (a refused command also leaves it in Hold); 2 the configuration or the
-progress file was refused.
+the operator (held in the air: no path, avoidance watchdog, blind for too long; or the link was
+lost); 1 stopped by a signal or an error (a refused command also leaves it in Hold); 2 the
+configuration, the progress file or the sensors at start were refused.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from typing import Any, TypeVar
 import structlog
 
 from avoidd.config import FieldConfig, VehicleConfig, load_field, load_vehicle
-from avoidd.errors import AvoiddError, ConfigError, CoverageError
+from avoidd.errors import AvoiddError, CameraError, ConfigError, CoverageError, SensorError
 from avoidd.flight.metrics import write_json_atomic
 from avoidd.flight.spray_run import (
     RunError,
@@ -45,14 +45,10 @@ from avoidd.flight.spray_run import (
     plan_spray_route,
 )
 from avoidd.flight.vehicle import Vehicle
+from avoidd.service import SensorsSilentError, fly_field
 
 log = structlog.get_logger()
 T = TypeVar("T")
-
-NO_SENSORS_WARNING = (
-    "WARNING: avoidd run has no sensors connected yet. It flies the spray route and avoids only "
-    "obstacles reported through its internal API (SprayRun.report_obstacle); nothing detects "
-    "obstacles on its own, so it is NOT protecting the vehicle. Keep a pilot ready to take over.")
 
 _ROOT = Path(__file__).resolve().parents[2]
 
@@ -80,11 +76,12 @@ def parse_obstacle(text: str) -> ObstacleArg:
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     run = subparsers.add_parser(
-        "run", help="fly the spray run of a field on PX4 (no sensors yet: see --help)",
-        description="Plan the field's spray rows and fly them on PX4 through MAVSDK: preflight, "
-                    "arm, takeoff, rows with the pump on, land; progress saved after every "
-                    "reached item so a restart resumes. NOT YET PROTECTING ANYTHING: the radar "
-                    "and camera are not wired in, obstacles come only from the internal API.")
+        "run", help="fly the spray run of a field on PX4, avoiding what the sensors see",
+        description="Plan the field's spray rows, open the vehicle file's radar and camera, "
+                    "connect to PX4 through MAVSDK and fly: preflight, arm, takeoff, rows with "
+                    "the pump on, land; obstacles found by the radar-camera fusion are flown "
+                    "around; a lost radar holds the vehicle until it is back; progress saved "
+                    "after every reached item so a restart resumes.")
     _common(run)
     run.add_argument("--connect", required=True, metavar="URL",
                      help="MAVSDK URL, e.g. serial:///dev/ttyTHS1:921600 or udpin://0.0.0.0:14540")
@@ -143,7 +140,8 @@ def run_cancellable(main: Coroutine[Any, Any, T]) -> T:
 async def fly(vehicle_cfg: VehicleConfig, field_cfg: FieldConfig, url: str, *,
               progress: Path | None, metrics: Path | None, fresh: bool, time_scale: float,
               obstacles: list[ObstacleArg]) -> RunResult:
-    """Connect, report ``obstacles``, fly the run; the vehicle is closed whatever happens."""
+    """``sim-run``: connect, report ``obstacles`` (no sensors), fly the run; the vehicle is
+    closed whatever happens."""
     route = plan_spray_route(field_cfg, vehicle_cfg)
     log.info("run.route_planned", field=route.field_name, rows=len(route.rows),
              items=len(route.items), spray_m=round(route.spray_length_m, 1))
@@ -170,17 +168,17 @@ def exit_code(result: RunResult) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    print(NO_SENSORS_WARNING, file=sys.stderr)
     loaded = _load(args)
     if loaded is None:
         return 2
     vehicle_cfg, field_cfg = loaded
-    log.warning("run.no_sensors", detail=NO_SENSORS_WARNING)
     try:
-        result = run_cancellable(fly(vehicle_cfg, field_cfg, args.connect,
-                                     progress=args.progress, metrics=args.metrics,
-                                     fresh=args.fresh, time_scale=args.time_scale,
-                                     obstacles=[]))
+        result = run_cancellable(fly_field(vehicle_cfg, field_cfg, args.connect,
+                                           progress=args.progress, metrics=args.metrics,
+                                           fresh=args.fresh, time_scale=args.time_scale))
+    except (SensorError, CameraError, SensorsSilentError) as err:
+        print(f"avoidd run: sensors: {err}", file=sys.stderr)
+        return 2
     except (RunError, CoverageError) as err:
         print(f"avoidd run: {err}", file=sys.stderr)
         return 2

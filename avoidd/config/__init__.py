@@ -20,6 +20,8 @@ from avoidd.config.models import (
     PlannerMethod,
     RadarConfig,
     RadarProtocol,
+    SensingConfig,
+    TrackerConfig,
     VehicleConfig,
     check_field_against_vehicle,
 )
@@ -37,6 +39,8 @@ __all__ = [
     "PlannerMethod",
     "RadarConfig",
     "RadarProtocol",
+    "SensingConfig",
+    "TrackerConfig",
     "VehicleConfig",
     "check_field_against_vehicle",
     "load_any",

@@ -453,6 +453,45 @@ class TrackerConfig(_Section):
         return self
 
 
+SensorLostPolicy = Literal["hold", "hold_for_operator"]
+CameraLostPolicy = Literal["radar_only", "hold", "hold_for_operator"]
+
+
+class SensingConfig(_Section):
+    """What the run does when a sensor goes away ("blind is not clear"), and how far ahead the
+    fusion works (:mod:`avoidd.service`). The paper flies with both sensors up; all ours."""
+
+    SECTION: ClassVar[str] = "sensing"
+
+    radar_lost: SensorLostPolicy = Field(
+        description='Radar stale while flying the route: "hold" stops (PX4 Hold) and resumes '
+        'when it is back; "hold_for_operator" stops and ends the run held.')
+    camera_lost: CameraLostPolicy = Field(
+        description='Camera silent: "radar_only" flies on with radar-only obstacles of '
+        'tracker.radar_only_width_m; "hold" / "hold_for_operator" as for the radar.')
+    camera_timeout_s: float = Field(
+        gt=0, le=10, description="No camera frame for this long: the camera is lost.")
+    resume_after_s: float = Field(
+        gt=0, le=60, description="A lost sensor must deliver again for this long before the "
+        "run goes on.")
+    max_blind_s: float = Field(
+        gt=0, le=3600, description="Held blind longer than this: the run ends held and the "
+        "operator takes over.")
+    lead_s: float = Field(
+        gt=0, le=30, description="Extract contours from this many seconds of flight before the "
+        "planning horizon, so that a track is confirmed when the run needs it.")
+
+    @model_validator(mode="after")
+    def _check(self) -> SensingConfig:
+        problems: list[tuple[str, str]] = []
+        if self.resume_after_s >= self.max_blind_s:
+            problems.append(("resume_after_s", f"must be less than {self._k('max_blind_s')} "
+                             f"({self.max_blind_s}), got {self.resume_after_s}; the run could "
+                             "never resume"))
+        _raise_if(problems)
+        return self
+
+
 class VehicleConfig(_Model):
     """One vehicle: airframe, sensor mounting, camera, radar and avoidance settings."""
 
@@ -464,6 +503,7 @@ class VehicleConfig(_Model):
     avoidance: AvoidanceConfig = Field(description="Obstacle avoidance and planning.")
     braking: BrakingConfig = Field(description="Measured stopping distances (brake-test).")
     tracker: TrackerConfig = Field(description="Obstacle tracker (association, confirmation).")
+    sensing: SensingConfig = Field(description="Sensor loss policy and the fusion's reach.")
 
     def stopping_distance_m(self, speed_mps: float) -> float:
         """v·t + d_stop(v) + r: distance flown during the latency, PX4's measured stop

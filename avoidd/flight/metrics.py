@@ -19,6 +19,7 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -78,11 +79,19 @@ class FlightMetrics:
     detours: list[DetourRecord] = field(default_factory=list)
     rows_completed: list[int] = field(default_factory=list)
     max_row_offset_m: float = 0.0
+    #: Each stop for a lost sensor (SprayRun's "blind is not clear").
+    blind_holds: list[dict[str, Any]] = field(default_factory=list)
+    #: What the sensing side adds (avoidd.service: tracks, detection ranges, latencies).
+    perception: dict[str, Any] = field(default_factory=dict)
+    #: Called by :meth:`as_dict` first, to bring ``perception`` up to date.
+    collectors: list[Callable[[], None]] = field(default_factory=list, repr=False)
     duration_s: float = 0.0
     outcome: str = "running"
     reason: str = ""
 
     def as_dict(self) -> dict[str, Any]:
+        for collect in self.collectors:
+            collect()
         detour_offsets = [d.max_offset_m for d in self.detours if math.isfinite(d.max_offset_m)]
         return {
             "field": self.field_name,
@@ -98,6 +107,8 @@ class FlightMetrics:
             "detour_length_m": round(sum(d.flown_length_m for d in self.detours), 3),
             "max_detour_offset_m": _num(max(detour_offsets, default=math.nan)),
             "max_row_offset_m": round(self.max_row_offset_m, 3),
+            "blind_holds": list(self.blind_holds),
+            "perception": dict(self.perception),
             "distances": "avoidd's own estimate from the reported global position, metres to "
                          "the obstacle surface; the simulator's status file has the truth",
         }

@@ -67,6 +67,16 @@ Choices
   coverage.next_item_on_row`, at least one acceptance diameter ahead of the rejoin point)
   becomes current, the pump goes back on and the mission resumes — straight from offboard,
   while the vehicle is still moving along the row.
+* **Blind is not clear** (:meth:`SprayRun.set_blind`, called by the sensing side,
+  :mod:`avoidd.service`): while a sensor the run depends on is lost, the run does not fly on
+  into what it cannot see. In ``mission`` (rows, turns, transits) it enters ``blind``: pump off
+  and PX4 Hold (PX4 brakes to a stop), and waits; once the sensors have been back for
+  ``sensing.resume_after_s`` it resumes the mission at the next item (the pump as that leg
+  needs it). Blind for longer than ``sensing.max_blind_s``, or told ``for_operator``
+  (the ``hold_for_operator`` policies), the run ends ``held``. A detour in progress is
+  finished first (it flies around obstacles already known); the hold follows at the rejoin.
+  Blind at preflight refuses to start. Both durations are of flight time, divided by
+  ``time_scale`` against a simulator. Each hold is in the metrics (``blind_holds``).
 * **Shutdown** (cancellation, which the CLI maps SIGTERM/SIGINT to): the pump off and Hold
   if airborne (never left in offboard: the offboard session's exit stops offboard first),
   logged as ``run.shutdown``; ``CancelledError`` is re-raised.
@@ -142,6 +152,7 @@ class RunState(enum.Enum):
     TAKEOFF = "takeoff"
     MISSION = "mission"
     AVOIDING = "avoiding"
+    BLIND = "blind"
     LANDING = "landing"
     DONE = "done"
     HELD = "held"
@@ -285,6 +296,10 @@ class SprayRun:
         self._inflation = planning_inflation_m(config)
         self.metrics = FlightMetrics(route.field_name, len(route.rows), safety_radius)
         self._wake = asyncio.Event()
+        self._blind: str | None = None
+        self._blind_for_operator = False
+        self._avoiding: tuple[int, ...] = ()
+        self._t0 = time.monotonic()
 
     @property
     def state(self) -> RunState:
@@ -298,6 +313,27 @@ class SprayRun:
     @property
     def obstacles(self) -> tuple[Circle, ...]:
         return tuple(self._obstacles)
+
+    @property
+    def route(self) -> Route:
+        return self._route
+
+    @property
+    def avoiding_obstacles(self) -> tuple[int, ...]:
+        """The obstacles (report order) of the manoeuvre in progress, else empty."""
+        return self._avoiding
+
+    def set_blind(self, reason: str | None, *, for_operator: bool = False) -> None:
+        """The sensing side's verdict: ``reason`` why the run cannot see, or None when it can
+        (module docstring, "Blind is not clear"). ``for_operator``: end the run held rather
+        than wait for the sensor."""
+        if reason == self._blind and for_operator == self._blind_for_operator:
+            return
+        log.info("run.sensors", blind=reason is not None, reason=reason,
+                 for_operator=for_operator, state=self._state.value)
+        self._blind = reason
+        self._blind_for_operator = for_operator
+        self._wake.set()
 
     async def report_obstacle(self, north: float, east: float, width: float) -> None:
         """An obstacle at route-frame ``(north, east)`` metres, ``width`` metres across.
@@ -356,7 +392,7 @@ class SprayRun:
 
     async def run(self) -> RunResult:
         """Fly the run to its end; see the module docstring for the states and endings."""
-        t0 = time.monotonic()
+        t0 = self._t0 = time.monotonic()
         reason = ""
         sampler: asyncio.Task[None] | None = None
         log.info("run.state", state=self._state.value, previous=None,
@@ -429,6 +465,8 @@ class SprayRun:
                     problems.append(f"the vehicle is {math.hypot(n, e):.1f} m from the field's "
                                     f"take-off point (limit {MAX_TAKEOFF_OFFSET_M:g} m)")
         self._next = await asyncio.to_thread(self._resume_point)  # reads the file
+        if self._blind is not None:
+            problems.append(f"sensors: {self._blind}")
         if problems:
             msg = "preflight: " + "; ".join(problems)
             raise RunError(msg)
@@ -521,6 +559,11 @@ class SprayRun:
                 if s.mission.finished:
                     log.info("run.mission_finished", rows_completed=len(self._rows_done()))
                     return "mission finished"
+            if self._blind is not None:
+                ended = await self._hold_blind()
+                if ended is not None:
+                    return ended
+                continue
             trigger = self._obstacle_ahead(s)
             if trigger is not None:
                 ended = await self._avoid(*trigger)
@@ -532,6 +575,52 @@ class SprayRun:
             self._wake.clear()
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self._wake.wait(), MONITOR_PERIOD_S)
+
+    async def _hold_blind(self) -> str | None:
+        """Hold while blind (module docstring); None once resumed, else why the run ended."""
+        loop = asyncio.get_running_loop()
+        reason = self._blind
+        started = loop.time()
+        s = self._v.state
+        ne = None if self._frames is None else self._frames.vehicle_route_ne(s)
+        record: dict[str, Any] = {
+            "reason": reason, "t_s": round(started - self._t0, 3),
+            "at_ne": None if ne is None else [round(ne[0], 2), round(ne[1], 2)],
+            "next_item": self._next, "outcome": "held"}
+        self.metrics.blind_holds.append(record)
+        self._enter(RunState.BLIND, reason=reason, action="hold, pump off",
+                    for_operator=self._blind_for_operator)
+        await self._hold_and_pump_off()
+        sensing = self._cfg.sensing
+        deadline = started + sensing.max_blind_s / self._time_scale
+        settle = sensing.resume_after_s / self._time_scale
+        clear_since: float | None = None
+        while True:
+            now = loop.time()
+            if not self._v.state.connected:
+                msg = "MAVSDK reports the vehicle disconnected"
+                raise LinkLostError(msg)
+            if self._blind_for_operator or now > deadline:
+                why = (f"blind: {self._blind or reason}" if self._blind_for_operator else
+                       f"blind for more than {sensing.max_blind_s:g} s: {self._blind or reason}")
+                record["blind_s"] = round((now - started) * self._time_scale, 3)
+                self._enter(RunState.HELD, reason=why, action="holding; operator takes over")
+                return why
+            if self._blind is None:
+                clear_since = now if clear_since is None else clear_since
+                if now - clear_since >= settle:
+                    break
+            else:
+                clear_since = None
+            self._wake.clear()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), MONITOR_PERIOD_S)
+        record["blind_s"] = round((loop.time() - started) * self._time_scale, 3)
+        record["outcome"] = "resumed"
+        log.info("run.blind_resume", reason=reason, blind_s=record["blind_s"], item=self._next)
+        await self._resume_mission_at(self._next, from_restart=False)
+        self._enter(RunState.MISSION, next_item=self._next, after="blind")
+        return None
 
     async def _note_progress(self, k: int, *, passed: bool = False) -> None:
         """Items before ``k`` are done (reached, or ``passed`` by a detour); save progress."""
@@ -624,6 +713,7 @@ class SprayRun:
         assert self._frames is not None
 
         def started(start: str) -> None:
+            self._avoiding = tuple(hits)
             self._enter(RunState.AVOIDING, row=row_index, obstacles=hits, start=start)
 
         executor = AvoidanceExecutor(self._v, self._route, self._cfg, self._frames,
@@ -648,6 +738,7 @@ class SprayRun:
             row_index, self._obstacles, cruise_mps=cruise, rejoin=rejoin, from_motion=not late,
             brake_if_no_path=False, on_start=started,
             lead_s=self._cfg.avoidance.latency_s * self._time_scale, time_scale=self._time_scale)
+        self._avoiding = ()
         record.trigger = self._trigger
         if record.outcome == "deferred":
             # No path from here yet (e.g. the rejoin point beyond the grid): fly on and plan

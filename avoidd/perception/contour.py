@@ -497,12 +497,12 @@ def _fallback_width(range_m: float, params: ContourParams) -> float:
 
 
 def _radar_only(range_m: float, azimuth_rad: float, elevation_rad: float,
-                window: SearchWindow | None, extrinsics: Extrinsics, camera: CameraConfig,
-                params: ContourParams, t: float) -> Obstacle:
+                window: SearchWindow | None, extrinsics: Extrinsics,
+                camera: CameraConfig | None, params: ContourParams, t: float) -> Obstacle:
     width = _fallback_width(range_m, params)
     height = params.fallback_height_m
     bbox: BBox | None = None
-    if window is not None and window.depth_m is not None:
+    if camera is not None and window is not None and window.depth_m is not None:
         u, v = window.anchor
         hw = width / 2 * camera.fx / window.depth_m
         hh = height / 2 * camera.fy / window.depth_m
@@ -513,6 +513,15 @@ def _radar_only(range_m: float, azimuth_rad: float, elevation_rad: float,
     return Obstacle(t=t, range_m=range_m, azimuth_rad=azimuth_rad,
                     position_m=(float(position[0]), float(position[1]), float(position[2])),
                     width_m=width, height_m=height, bbox_px=bbox, source="radar_only")
+
+
+def radar_only_obstacle(range_m: float, azimuth_rad: float, elevation_rad: float | None, *,
+                        extrinsics: Extrinsics, params: ContourParams | None = None,
+                        t: float = 0.0) -> Obstacle:
+    """The obstacle at one radar target with no image (camera silent): the radar's point and
+    the fallback size, as :func:`extract` reports when no outline is found (no pixel box)."""
+    p = params if params is not None else ContourParams()
+    return _radar_only(range_m, azimuth_rad, elevation_rad or 0.0, None, extrinsics, None, p, t)
 
 
 def extract_obstacle(image_bgr: Image, range_m: float, azimuth_rad: float, *,
@@ -542,5 +551,6 @@ __all__ = [
     "extract_obstacle",
     "find_contour",
     "grayscale",
+    "radar_only_obstacle",
     "search_window",
 ]

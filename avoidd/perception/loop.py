@@ -21,6 +21,13 @@ sensors' own (:class:`~avoidd.sensors.radar.RadarReader` on the event loop's rea
   ``camera_timeout_s`` logs ``fusion.camera_silent`` (and ``fusion.camera_back`` when frames
   return); stale radar shows in :attr:`stats` and in the radar reader's own ``radar.stale``
   events. :attr:`healthy` is what a supervisor checks before trusting "no obstacle".
+* **Camera silent → radar only** (``radar_only_when_camera_silent``, the default): while no frame
+  comes, the loop wakes at the camera's nominal period and turns the nearest radar target
+  inside the warning distance into a ``"radar_only"`` obstacle
+  (:func:`~avoidd.perception.contour.radar_only_obstacle`: the radar's point, the fallback
+  size), stamped with that radar frame's time, so the tracker still sees the obstacle and
+  gives it its conservative width. The first ``camera_timeout_s`` of the silence has no
+  obstacles (the camera might only be late); :attr:`camera_ok` says which mode the loop is in.
 
 ``aclose()`` cancels and awaits both tasks and ends iteration; it is safe to call twice.
 """
@@ -30,7 +37,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import TracebackType
 from typing import Protocol
 
@@ -38,7 +45,7 @@ import structlog
 
 from avoidd._aio import DropOldestQueue, TaskOwner
 from avoidd.config.models import CameraConfig
-from avoidd.perception.contour import ContourParams, extract_obstacle
+from avoidd.perception.contour import ContourParams, extract_obstacle, radar_only_obstacle
 from avoidd.perception.obstacle import Obstacle
 from avoidd.perception.projection import Extrinsics
 from avoidd.perception.timesync import Decision, FusionParams, RadarHistory, decide
@@ -70,6 +77,7 @@ class FusionStats:
     fused: int = 0
     dropped_obstacles: int = 0
     camera_silences: int = 0
+    radar_only: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
     extract_ms_total: float = 0.0
     extract_ms_max: float = 0.0
@@ -100,6 +108,8 @@ class FusionLoop:
         camera_config: CameraConfig,
         contour: ContourParams | None = None,
         camera_timeout_s: float = 0.5,
+        radar_only_when_camera_silent: bool = True,
+        camera_fps: float = 30.0,
         queue_size: int = 8,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -110,6 +120,9 @@ class FusionLoop:
         self._camera_config = camera_config
         self._contour = contour
         self._camera_timeout_s = camera_timeout_s
+        self._radar_only = radar_only_when_camera_silent
+        self._radar_only_period_s = 1.0 / camera_fps
+        self._contour_params = contour or ContourParams()
         self._clock = clock
         self._history = RadarHistory(horizon_s=max(1.0, 4 * params.stale_after_s))
         self._queue: DropOldestQueue[Obstacle] = DropOldestQueue(queue_size)
@@ -159,6 +172,20 @@ class FusionLoop:
         d = self.last_decision
         return d is None or d.reason not in ("no_radar", "stale")
 
+    @property
+    def params(self) -> FusionParams:
+        return self._params
+
+    def set_warning_distance(self, metres: float) -> None:
+        """Extract (and range radar-only) obstacles from this far on: the flight side sets it
+        from the speed it flies (:mod:`avoidd.service`)."""
+        self._params = replace(self._params, warning_distance_m=metres)
+
+    @property
+    def camera_ok(self) -> bool:
+        """False from ``camera_timeout_s`` without a frame until the next frame."""
+        return self._camera_ok
+
     async def get(self) -> Obstacle | None:
         """The oldest queued obstacle, waiting for one; None once the loop is closed."""
         return await self._queue.get()
@@ -180,13 +207,18 @@ class FusionLoop:
 
     async def _process(self) -> None:
         while True:
+            # Camera silent: wake at its nominal period and range the radar alone.
+            timeout = self._camera_timeout_s if self._camera_ok else self._radar_only_period_s
             try:
-                frame = await self._camera.next_frame(timeout=self._camera_timeout_s)
+                frame = await self._camera.next_frame(timeout=timeout)
             except TimeoutError:
                 if self._camera_ok:
                     self._camera_ok = False
                     self.stats.camera_silences += 1
-                    log.warning("fusion.camera_silent", timeout_s=self._camera_timeout_s)
+                    log.warning("fusion.camera_silent", timeout_s=self._camera_timeout_s,
+                                action="radar-only obstacles" if self._radar_only else "none")
+                if self._radar_only:
+                    self._radar_only_step()
                 continue
             if not self._camera_ok:
                 self._camera_ok = True
@@ -203,6 +235,29 @@ class FusionLoop:
             if decision.extract and decision.target is not None:
                 await self._extract(frame, decision)
 
+    def _radar_only_step(self) -> None:
+        """One camera period without a camera: the nearest radar target inside the warning
+        distance becomes a ``"radar_only"`` obstacle at the radar frame's time."""
+        now = self._clock()
+        decision = decide(now, now, self._history, self._params)
+        self.last_decision = decision
+        reason = f"radar_only_{decision.reason}"
+        self.stats.reasons[reason] = self.stats.reasons.get(reason, 0) + 1
+        if not decision.extract or decision.target is None or decision.radar is None:
+            return
+        target = decision.target
+        obstacle = radar_only_obstacle(
+            target.range_m, target.azimuth_rad, target.elevation_rad,
+            extrinsics=self._extrinsics, params=self._contour_params, t=decision.radar.t_rx)
+        self.stats.radar_only += 1
+        self._emit(obstacle)
+
+    def _emit(self, obstacle: Obstacle) -> None:
+        before = self._queue.dropped
+        self._queue.put_nowait(obstacle)
+        self.stats.dropped_obstacles += self._queue.dropped - before
+        self.latest = obstacle
+
     async def _extract(self, frame: CameraFrame, decision: Decision) -> None:
         target = decision.target
         assert target is not None
@@ -217,9 +272,6 @@ class FusionLoop:
         stats.fused += obstacle.source == "fused"
         stats.extract_ms_total += ms
         stats.extract_ms_max = max(stats.extract_ms_max, ms)
-        before = self._queue.dropped
-        self._queue.put_nowait(obstacle)
-        stats.dropped_obstacles += self._queue.dropped - before
-        self.latest = obstacle
+        self._emit(obstacle)
         log.debug("fusion.obstacle", range_m=obstacle.range_m, source=obstacle.source,
                   width_m=obstacle.width_m, ms=round(ms, 2))

@@ -232,6 +232,8 @@ class Tracker:
         self._now = -math.inf  # the latest time seen, detections and ticks
         self._latest_t = -math.inf  # the latest detection time
         self.detections = 0
+        #: The track the latest accepted detection went to (None before the first).
+        self.last_track_id: int | None = None
         self.rejected: dict[str, int] = {}
         self.dropped_tentative = 0
 
@@ -303,6 +305,7 @@ class Tracker:
             self._next_id += 1
             self._tracks.append(track)
         self._hit(track, sample, t, fused, obstacle.width_m, obstacle.height_m)
+        self.last_track_id = track.id
         events.extend(self._report(track, t))
         return events
 
