@@ -297,14 +297,17 @@ class TestVehicleProblems:
                                           "braking", "tracker", "sensing"}
 
     def test_sensing_policy_choices(self, tmp_path: Path) -> None:
-        """A sensor-loss policy outside the choices is named with them; resume must come
-        before the blind limit."""
-        path = write(tmp_path, edit(edit(VEHICLE_TEXT, 'radar_lost = "hold"',
-                                         'radar_lost = "ignore"'),
-                                    "resume_after_s = 1.0", "resume_after_s = 200.0"))
+        """A sensor-loss policy outside the choices is named with them."""
+        path = write(tmp_path, edit(VEHICLE_TEXT, 'radar_lost = "hold"', 'radar_lost = "ignore"'))
         problems = problems_of(path)
-        assert set(problems) == {"sensing.radar_lost", "sensing.resume_after_s"}
+        assert list(problems) == ["sensing.radar_lost"]
         assert '"hold" or "hold_for_operator"' in problems["sensing.radar_lost"]
+
+    def test_sensing_resume_before_blind_limit(self, tmp_path: Path) -> None:
+        """A run that must stay blind-free longer than it may be held could never resume."""
+        path = write(tmp_path, edit(VEHICLE_TEXT, "max_blind_s = 120.0", "max_blind_s = 0.5"))
+        problems = problems_of(path)
+        assert list(problems) == ["sensing.resume_after_s"]
         assert "sensing.max_blind_s" in problems["sensing.resume_after_s"]
 
     def test_unknown_protocol(self, tmp_path: Path) -> None:
