@@ -19,15 +19,11 @@ SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
 def field_toml(field: Any) -> str:
-    """A field file's text for ``field`` (a :class:`avoidd.config.FieldConfig` without
-    exclusion zones), for tests that run ``avoidd run`` as a process."""
-    corners = ", ".join(f"[{lat!r}, {lon!r}]" for lat, lon in field.boundary)
-    return (f'kind = "field"\nname = "{field.name}"\nboundary = [{corners}]\n'
-            f"exclusion_zones = []\nspray_altitude_m = {field.spray_altitude_m}\n"
-            f"speed_mps = {field.speed_mps}\nswath_width_m = {field.swath_width_m}\n"
-            f"row_heading_deg = {field.row_heading_deg}\n"
-            f"headland_margin_m = {field.headland_margin_m}\n"
-            f"[takeoff]\nlat = {field.takeoff.lat!r}\nlon = {field.takeoff.lon!r}\n")
+    """A field file's text for ``field`` (a :class:`avoidd.config.FieldConfig`), for tests that
+    run ``avoidd run`` as a process."""
+    from avoidd.config.writer import to_toml
+
+    return to_toml(field)
 
 
 def shared_path(*parts: str) -> Path:

@@ -626,3 +626,30 @@ class TestKeyPath:
     def test_key_path(self, loc: tuple[int | str, ...], expected: str) -> None:
         """Locations become dotted keys with list indices in brackets."""
         assert key_path(loc) == expected
+
+
+class TestWriter:
+    """Config files written by avoidd (the simulated world's vehicle file, imported fields)."""
+
+    def test_shipped_files_round_trip(self, tmp_path: Path) -> None:
+        from avoidd.config.writer import to_toml
+
+        vehicle = load_vehicle(ROOT / "configs" / "vehicle.toml")
+        field = load_field(ROOT / "configs" / "fields" / "jiangsu-test-field.toml")
+        for name, model, load in (("v.toml", vehicle, load_vehicle), ("f.toml", field, load_field)):
+            path = tmp_path / name
+            path.write_text(to_toml(model, header="written by a test\nsecond line"),
+                            encoding="utf-8")
+            assert load(path) == model
+            assert path.read_text(encoding="utf-8").startswith("# written by a test\n# second")
+
+    def test_values(self) -> None:
+        from avoidd.config.writer import toml_value
+
+        assert toml_value('a "b"\n') == '"a \\"b\\"\\n"'
+        assert toml_value([1, 2.5, True]) == "[1, 2.5, true]"
+        assert toml_value({"lat": 1.0}) == "{ lat = 1.0 }"
+        with pytest.raises(ValueError, match="finite"):
+            toml_value(math.inf)
+        with pytest.raises(TypeError, match="no TOML form"):
+            toml_value(object())
