@@ -23,7 +23,8 @@ or all of it in one call, :func:`fly_field`.
   - *poses*: every position update of the vehicle goes into a
     :class:`~avoidd.perception.pose_history.PoseHistory` (route frame, ``time.monotonic()``
     stamps: the sensors' clock);
-  - *detections*: each fused obstacle goes through the
+  - *detections*: each fused obstacle (while PX4 reports the vehicle in the air: standing,
+    the radar looks along the ground) goes through the
     :class:`~avoidd.perception.tracker.Tracker`, placed with the pose at the frame's time;
     ``Confirmed`` → ``SprayRun.report_obstacle``, ``Updated`` → ``SprayRun.update_obstacle``;
   - *health* ("blind is not clear", the vehicle file's ``[sensing]``): every
@@ -44,9 +45,12 @@ or all of it in one call, :func:`fly_field`.
 * **Metrics** (``perception`` in the run's metrics document, kept current while flying): per
   confirmed track the first detection and the confirmation (seconds after the run started,
   and the range of the confirming detection), the final estimate and its width source, hits;
-  per manoeuvre the sense-to-setpoint latency: wall time from the newest detection of the
-  obstacles it avoids (its camera frame's receipt, within 17 ms of the paired radar frame)
-  to the first offboard setpoint; the blind periods; the loop's and the tracker's counters.
+  per manoeuvre the latency, wall time from the newest detection of the obstacles it avoids
+  (the receipt of its camera frame, within 17 ms of the paired radar frame; a radar-only
+  detection's radar frame): ``sense_to_command_s`` until the detour is planned and its first
+  command goes out, ``sense_to_setpoint_s`` until offboard runs on the first setpoint (from
+  motion; for a stop-first manoeuvre the stop command is the avoidance command and there is
+  no setpoint yet, None); the sensor events; the loop's and the tracker's counters.
 """
 
 from __future__ import annotations
@@ -191,8 +195,8 @@ class Sensing:
 class Perception:
     """Tracker, pose history and sensor health for one :class:`SprayRun` (module docstring)."""
 
-    def __init__(self, sensing: Sensing, vehicle: Vehicle, run: SprayRun, config: VehicleConfig
-                 ) -> None:
+    def __init__(self, sensing: Sensing, vehicle: Vehicle, run: SprayRun, config: VehicleConfig,
+                 *, time_scale: float = 1.0) -> None:
         self._sensing = sensing
         self._vehicle = vehicle
         self._run = run
@@ -205,7 +209,13 @@ class Perception:
         self._last_seen: dict[int, float] = {}  # run index → newest detection (frame time)
         self._t0 = time.monotonic()
         self._health: Health | None = None
-        self._latencies: list[float] = []
+        self._time_scale = time_scale
+        self._radar_bad_since: float | None = None
+        self._starts: dict[int, float] = {}  # manoeuvre number → when it started
+        self._latencies: list[dict[str, Any]] = []
+        self._pending: dict[str, Any] | None = None
+        self._seen_t: float | None = None
+        self._on_ground = 0
         self._tracks: dict[int, dict[str, Any]] = {}
         self.report: dict[str, Any] = run.metrics.perception
         speeds = [i.speed_mps for i in run.route.items] or [config.airframe.min_speed_mps]
@@ -226,7 +236,7 @@ class Perception:
         self._sensing.fusion.set_warning_distance(self.extract_within_m)
         self._t0 = time.monotonic()
         self.report.update({"extract_within_m": round(self.extract_within_m, 2), "tracks": [],
-                            "latencies_s": self._latencies, "sensor_events": []})
+                            "latencies": self._latencies, "sensor_events": []})
         log.info("perception.start", extract_within_m=round(self.extract_within_m, 2),
                  radar_lost=self._cfg.sensing.radar_lost,
                  camera_lost=self._cfg.sensing.camera_lost)
@@ -242,17 +252,32 @@ class Perception:
         # A perception task that dies leaves the run blind: it must not fly on.
         self._run.set_blind(f"perception failed: {exc!r}")
 
+    def on_avoid_start(self, obstacles: tuple[int, ...], start: str) -> None:
+        """The run's manoeuvre hook: planned, about to command (the stop, or offboard)."""
+        seen = [self._last_seen[i] for i in obstacles if i in self._last_seen]
+        self._seen_t = max(seen) if seen else None
+        self._pending = {"start": start, "obstacles": list(obstacles),
+                         "sense_to_command_s": self._since_seen()}
+        if start == "stop":  # the first avoidance command is the stop itself
+            self._close_latency(None)
+
     async def before_setpoint(self, index: int, _target: PositionNed) -> None:
-        """The run's setpoint hook: the first setpoint of a manoeuvre closes its latency."""
-        if index != 0:
-            return
-        seen = [self._last_seen[i] for i in self._run.avoiding_obstacles if i in self._last_seen]
-        if not seen:
-            return
-        latency = time.monotonic() - max(seen)
-        self._latencies.append(round(latency, 4))
-        log.info("perception.latency", sense_to_setpoint_s=round(latency, 4),
-                 obstacles=list(self._run.avoiding_obstacles))
+        """The run's setpoint hook: the first setpoint of a manoeuvre from motion closes its
+        latency (offboard is then running: the first setpoint was acknowledged)."""
+        if index == 0 and self._pending is not None:
+            self._close_latency(self._since_seen())
+
+    def _since_seen(self) -> float | None:
+        """Since the newest detection of the manoeuvre's obstacles when it was planned."""
+        return None if self._seen_t is None else round(time.monotonic() - self._seen_t, 4)
+
+    def _close_latency(self, to_setpoint: float | None) -> None:
+        entry = self._pending
+        assert entry is not None
+        self._pending = None
+        entry["sense_to_setpoint_s"] = to_setpoint
+        self._latencies.append(entry)
+        log.info("perception.latency", **entry)
 
     # -- tasks ----------------------------------------------------------------------------------
 
@@ -281,6 +306,9 @@ class Perception:
             await self._detection(obstacle)
 
     async def _detection(self, obstacle: Obstacle) -> None:
+        if not self._vehicle.state.in_air:
+            self._on_ground += 1  # standing or landing: the radar looks along the ground
+            return
         for event in self.tracker.update(obstacle, self.history):
             match event:
                 case Confirmed(track):
@@ -301,7 +329,7 @@ class Perception:
                     await self._run.update_obstacle(self._index[track.id], track.north_m,
                                                     track.east_m, track.width_m)
                 case Stale(track) | Reacquired(track):
-                    log.debug("perception.track", event=type(event).__name__, track=track.id)
+                    log.debug("perception.track", kind=type(event).__name__, track=track.id)
                 case Rejected(t, reason, detail):
                     log.debug("perception.rejected", t=t, reason=reason, detail=detail)
         track_id = self.tracker.last_track_id
@@ -310,14 +338,22 @@ class Perception:
 
     async def _watch_health(self) -> None:
         while True:
-            self._judge(self._sensing.health())
+            self._judge(self._sensing.health(), time.monotonic())
             for event in self.tracker.tick(time.monotonic()):
                 if isinstance(event, Stale | Reacquired):
-                    log.debug("perception.track", event=type(event).__name__,
+                    log.debug("perception.track", kind=type(event).__name__,
                               track=event.track.id)
             await asyncio.sleep(HEALTH_PERIOD_S)
 
-    def _judge(self, health: Health) -> None:
+    def _judge(self, health: Health, now: float) -> None:
+        if not health.radar_ok:
+            # Stale but not yet lost (sensing.radar_lost_after_s): judged as still there.
+            since = self._radar_bad_since = self._radar_bad_since or now
+            grace = self._cfg.sensing.radar_lost_after_s / self._time_scale
+            if health.radar == "stale" and now - since < grace:
+                health = Health("ok", health.camera)
+        else:
+            self._radar_bad_since = None
         before = self._health
         self._health = health
         policy = self._cfg.sensing
@@ -360,10 +396,12 @@ class Perception:
         stats = self._sensing.fusion.stats
         self.report.update({
             "detections": self.tracker.detections, "rejected": dict(self.tracker.rejected),
+            "ignored_on_ground": self._on_ground,
             "tentative_dropped": self.tracker.dropped_tentative,
             "fusion": {"frames": stats.frames, "radar_frames": stats.radar_frames,
                        "extracted": stats.extracted, "fused": stats.fused,
-                       "radar_only": stats.radar_only, "camera_silences": stats.camera_silences,
+                       "radar_only": stats.radar_only, "secondary": stats.secondary,
+                       "camera_silences": stats.camera_silences,
                        "extract_ms_mean": round(stats.extract_ms_mean, 2),
                        "extract_ms_max": round(stats.extract_ms_max, 2),
                        "reasons": dict(stats.reasons)},
@@ -395,10 +433,14 @@ async def fly_field(vehicle_cfg: VehicleConfig, field_cfg: FieldConfig, url: str
             if perception is not None:
                 await perception.before_setpoint(index, target)
 
+        def started(obstacles: tuple[int, ...], start: str) -> None:
+            if perception is not None:
+                perception.on_avoid_start(obstacles, start)
+
         run = SprayRun(vehicle, route, vehicle_cfg, field_cfg=field_cfg, progress_path=progress,
                        metrics_path=metrics, fresh=fresh, time_scale=time_scale,
-                       before_setpoint=hook)
-        perception = Perception(sensing, vehicle, run, vehicle_cfg)
+                       before_setpoint=hook, on_avoid_start=started)
+        perception = Perception(sensing, vehicle, run, vehicle_cfg, time_scale=time_scale)
         async with perception:
             return await run.run()
 

@@ -132,7 +132,7 @@ class TestShippedVehicle:
         v = load_vehicle(VEHICLE)
         assert v.braking.stop_distance_at(3.0) == pytest.approx(4.3 + 0.23 / 0.87 * 1.8)
         assert v.stopping_distance_m(3.0) == pytest.approx(0.6 + v.braking.stop_distance_at(3.0)
-                                                           + 1.0)
+                                                           + v.avoidance.safety_margin_m)
 
 
 class TestBraking:
@@ -384,7 +384,8 @@ class TestVehicleProblems:
         problems = problems_of(path)
         assert set(problems) == {"airframe.max_speed_mps", "avoidance.grid_extent_m[0]"}
         a = (5.59**2 - 4.84**2) / (2 * 12.3)
-        stop = 8 * 0.2 + 20.5 + (64 - 5.59**2) / (2 * a) + 1.0
+        margin = load_vehicle(VEHICLE).avoidance.safety_margin_m
+        stop = 8 * 0.2 + 20.5 + (64 - 5.59**2) / (2 * a) + margin
         assert f"{stop:.2f} m" in problems["airframe.max_speed_mps"]
         assert "radar.max_range_m" in problems["airframe.max_speed_mps"]
 

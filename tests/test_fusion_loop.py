@@ -181,12 +181,15 @@ class TestFusionLoop:
                 # Meanwhile the radar alone ranges the column: radar-only obstacles.
                 await until(lambda: fusion.stats.radar_only >= 3)
                 ob = fusion.latest
-                assert ob is not None and ob.source == "radar_only" and ob.bbox_px is None
+                assert ob is not None
+                assert ob.source == "radar_only"
+                assert ob.bbox_px is None
                 assert ob.range_m == pytest.approx(RANGE_M, abs=0.01)
                 assert time.monotonic() - ob.t < 0.2  # stamped with a fresh radar frame
                 frames = fusion.stats.frames
                 await until(lambda: fusion.stats.frames > frames)
-                assert fusion.healthy and fusion.camera_ok
+                assert fusion.healthy
+                assert fusion.camera_ok
                 radar_only = fusion.stats.radar_only
                 await asyncio.sleep(0.2)
                 assert fusion.stats.radar_only == radar_only  # fused again, not radar-only

@@ -130,7 +130,8 @@ class TestProgressAndMission:
         cfg = vehicle_cfg()
         route = route_of(small_field(), cfg)
         run = SprayRun(None, route, cfg)  # type: ignore[arg-type]  # no flight: pure maths
-        r = 1.6 + 0.5 + 0.5  # safety radius + tracking allowance + two grid cells
+        # safety radius (half the wheelbase + the margin) + tracking allowance + two grid cells
+        r = 0.6 + cfg.avoidance.safety_margin_m + 0.5 + 0.5
         stop = cfg.braking.stop_distance_at
         assert run.warning_distance(0.0) == pytest.approx(max(2.0, r))
         assert run.warning_distance(3.0) == pytest.approx(3 * 0.2 + stop(3.0) + r)
@@ -145,7 +146,7 @@ class TestProgressAndMission:
         cfg = vehicle_cfg()
         run = SprayRun(None, route_of(small_field(), cfg), cfg)  # type: ignore[arg-type]
         assert run.planning_horizon(2.0) == pytest.approx(run.warning_distance(2.0) + 6.0)
-        cap = cfg.avoidance.grid_extent_m[0] - 2 * 2.1 - 0.5
+        cap = cfg.avoidance.grid_extent_m[0] - 2 * (0.6 + cfg.avoidance.safety_margin_m + 0.5) - 0.5
         assert run.planning_horizon(6.0) == pytest.approx(cap)
         assert run.planning_horizon(0.0) == run.warning_distance(0.0)
 

@@ -304,7 +304,9 @@ class TestWidth:
         (update,) = of(Updated, events)
         assert update.previous[2] == VEHICLE.tracker.radar_only_width_m
         assert update.track.width_m == pytest.approx(0.30)
-        assert update.moved_m == pytest.approx(0.35, abs=0.01)
+        # The centre moves by half the change of width along the bearing.
+        assert update.moved_m == pytest.approx((VEHICLE.tracker.radar_only_width_m - 0.30) / 2,
+                                               abs=0.01)
         assert tr.tracks[0].width_m == 0.35
         assert tr.tracks[0].east_m == pytest.approx(-15.0 + 0.15 - 0.175, abs=0.01)
 
@@ -398,3 +400,34 @@ class TestStaleness:
 def test_config_confirm_n_within_confirm_m() -> None:
     with pytest.raises(ValidationError, match="confirm_n"):
         TrackerConfig.model_validate({**VEHICLE.tracker.model_dump(), "confirm_n": 20})
+
+
+class TestGroundReturns:
+    """Returns from the ground (the radar's lower beam edge, flying low) are not obstacles."""
+
+    def test_ground_point_rejected_pole_point_kept(self) -> None:
+        tr = tracker()
+        pose = flying_west(0.0)  # 2 m above the take-off point
+        # The beam's lower edge (-15°) from the radar (2 + 0.32 - 0.14 = 2.18 m up) meets the
+        # ground 8.1 m ahead: body Z of that point = -(2 + 0.32).
+        ground = Obstacle(0.0, 8.4, 0.0, (0.0, L_R + 8.1, -2.32), 1.0, 12.0, None, "radar_only")
+        events = tr.add(ground, pose)
+        assert [(type(e), e.reason) for e in events if isinstance(e, Rejected)] == [
+            (Rejected, "ground")]
+        assert tr.tracks == ()
+        assert tr.rejected == {"ground": 1}
+        # Just above the threshold (0.3 m above the ground) it is a detection.
+        low = Obstacle(0.0, 8.4, 0.0, (0.0, L_R + 8.1, -2.32 + 0.31), 1.0, 12.0, None,
+                       "radar_only")
+        tr.add(low, pose)
+        assert len(tr.tracks) == 1
+
+    def test_height_uses_the_pose_altitude_and_the_body_height(self) -> None:
+        """Standing on the ground (down = 0) a point level with the radar (0.18 m above the
+        ground, H_r) is below the threshold; the same body point at 2 m is not."""
+        tr = tracker()
+        radar_level = Obstacle(0.0, 5.0, 0.0, (0.0, L_R + 5.0, -0.14), 0.3, 8.0, None, "fused")
+        standing = Pose(0.0, 0.0, 0.0, 0.0, 270.0, (0.0, 0.0, 0.0))
+        assert [e.reason for e in tr.add(radar_level, standing)
+                if isinstance(e, Rejected)] == ["ground"]
+        assert [e for e in tr.add(radar_level, flying_west(0.1)) if isinstance(e, Rejected)] == []

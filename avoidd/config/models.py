@@ -442,6 +442,9 @@ class TrackerConfig(_Section):
     stale_after_s: float = Field(
         gt=0, le=600, description="A track not detected for this long is marked stale (kept).")
     max_tracks: int = Field(ge=1, le=100_000, description="Most tracks held at once.")
+    min_height_m: float = Field(
+        ge=0, le=10, description="A radar return from lower than this above the ground is the "
+        "ground (or the crop), not an obstacle.")
 
     @model_validator(mode="after")
     def _check(self) -> TrackerConfig:
@@ -471,6 +474,9 @@ class SensingConfig(_Section):
         'tracker.radar_only_width_m; "hold" / "hold_for_operator" as for the radar.')
     camera_timeout_s: float = Field(
         gt=0, le=10, description="No camera frame for this long: the camera is lost.")
+    radar_lost_after_s: float = Field(
+        ge=0, le=5, description="Radar stale (radar.stale_after_s) this much longer: the radar "
+        "is lost and the run goes blind.")
     resume_after_s: float = Field(
         gt=0, le=60, description="A lost sensor must deliver again for this long before the "
         "run goes on.")

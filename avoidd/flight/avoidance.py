@@ -314,7 +314,6 @@ class AvoidanceExecutor:
                 if on_start is not None:
                     on_start("motion")
                 self._note_plan(record, detour, row_index)
-                await self._v.set_actuator(self._pump_actuator, self._pump_off)
                 await self._fly(detour, record, row, cruise_mps=cruise_mps,
                                 start_speed=math.hypot(vn, ve), rejoin=rejoin,
                                 time_scale=time_scale)
@@ -407,6 +406,9 @@ class AvoidanceExecutor:
                                     velocity=VelocityNed(*first.velocity, 0.0)) as session:
             log.info("avoid.offboard_started", start=record.start, path_m=round(rejoin_s, 2),
                      speed_mps=round(start_speed, 2), watchdog_s=av.setpoint_timeout_s)
+            # The pump after the first setpoint: from motion, every millisecond before the
+            # vehicle turns counts; a few more centimetres sprayed do not.
+            await self._v.set_actuator(self._pump_actuator, self._pump_off)
             producer = asyncio.create_task(
                 self._produce(session, tracker, down, yaw0, rejoin_s, record, rejoin,
                               SETPOINT_PERIOD_S * time_scale),

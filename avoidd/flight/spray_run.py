@@ -95,6 +95,7 @@ import hashlib
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -268,7 +269,8 @@ class SprayRun:
                  field_cfg: FieldConfig | None = None, progress_path: Path | None = None,
                  metrics_path: Path | None = None, fresh: bool = False,
                  time_scale: float = 1.0, before_setpoint: SetpointHook | None = None,
-                 avoid_from_motion: bool = True) -> None:
+                 avoid_from_motion: bool = True,
+                 on_avoid_start: Callable[[tuple[int, ...], str], None] | None = None) -> None:
         if not time_scale > 0:
             msg = f"time_scale must be > 0, got {time_scale!r}"
             raise ValueError(msg)
@@ -282,6 +284,7 @@ class SprayRun:
         self._time_scale = time_scale
         self._before_setpoint = before_setpoint
         self._from_motion = avoid_from_motion
+        self._on_avoid_start = on_avoid_start
         self._trigger: dict[str, float] = {}
         self._retry_ahead_m = math.inf
         self._state = RunState.PREFLIGHT
@@ -714,6 +717,8 @@ class SprayRun:
 
         def started(start: str) -> None:
             self._avoiding = tuple(hits)
+            if self._on_avoid_start is not None:
+                self._on_avoid_start(self._avoiding, start)
             self._enter(RunState.AVOIDING, row=row_index, obstacles=hits, start=start)
 
         executor = AvoidanceExecutor(self._v, self._route, self._cfg, self._frames,

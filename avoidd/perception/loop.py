@@ -28,6 +28,12 @@ sensors' own (:class:`~avoidd.sensors.radar.RadarReader` on the event loop's rea
   size), stamped with that radar frame's time, so the tracker still sees the obstacle and
   gives it its conservative width. The first ``camera_timeout_s`` of the silence has no
   obstacles (the camera might only be late); :attr:`camera_ok` says which mode the loop is in.
+* **Every target in reach.** The contour is extracted for the nearest target inside the
+  warning distance only (§2.2.2); every other target of a paired frame inside the radar's field
+  of view and range (``params.fov``) goes out as a ``"radar_only"`` obstacle
+  (``stats.secondary``; no pixels are touched for it). So an obstacle is tracked from its first
+  return at the radar's 30 m, the one behind another (Scenario C's tree 9 m behind the pole)
+  too, and the camera measures each once it is the nearest inside the warning distance.
 
 ``aclose()`` cancels and awaits both tasks and ends iteration; it is safe to call twice.
 """
@@ -78,6 +84,7 @@ class FusionStats:
     dropped_obstacles: int = 0
     camera_silences: int = 0
     radar_only: int = 0
+    secondary: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
     extract_ms_total: float = 0.0
     extract_ms_max: float = 0.0
@@ -232,8 +239,25 @@ class FusionLoop:
             decision = decide(frame.t_rx, now, self._history, self._params)
             self.last_decision = decision
             stats.reasons[decision.reason] = stats.reasons.get(decision.reason, 0) + 1
-            if decision.extract and decision.target is not None:
+            extracted = decision.extract and decision.target is not None
+            if extracted:
                 await self._extract(frame, decision)
+            self._secondary(decision, extracted)
+
+    def _secondary(self, decision: Decision, extracted: bool) -> None:
+        """The paired frame's targets in the field of view that got no contour, as
+        ``"radar_only"`` obstacles (module docstring, "Every target in reach")."""
+        frame, nearest = decision.radar, decision.target
+        if frame is None or nearest is None:
+            return
+        p = self._params
+        for target in frame.targets:
+            if (extracted and target is nearest) or not p.fov.contains(target):
+                continue
+            self.stats.secondary += 1
+            self._emit(radar_only_obstacle(
+                target.range_m, target.azimuth_rad, target.elevation_rad,
+                extrinsics=self._extrinsics, params=self._contour_params, t=frame.t_rx))
 
     def _radar_only_step(self) -> None:
         """One camera period without a camera: the nearest radar target inside the warning

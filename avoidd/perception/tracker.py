@@ -73,6 +73,15 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   the whole run*: a pole does not vanish because it left the radar's ±25° view beside the
   vehicle, and the next row passes it again. It still associates and is refined. Tracks are
   only forgotten when the :class:`Tracker` is (one per run); at most ``max_tracks`` are held.
+* **Ground returns**: a detection whose reflecting point is less than
+  ``tracker.min_height_m`` above the ground is not an obstacle (:class:`Rejected`,
+  ``"ground"``): the radar's lower beam edge meets the ground at short range when flying low
+  (Table 1: ±15°, so 7.5 m ahead at 2 m), and crops under the spray boom return too. Height =
+  the pose's altitude above the take-off point (``−down``) + the body origin's height when
+  standing (``mounting.h_u_m``) + the point's body ``Z`` (Eq. 4's frame): flat ground at the
+  take-off height is assumed, as the spraying altitude itself assumes. A radar without
+  elevation places the point at its own height, so nothing is rejected that way; a wire pole's
+  nearest point is level with the radar, well above the threshold.
 * Not done: merging two tracks of one obstacle (a duplicate confirmed track is an overlapping
   disc, which is safe), roll and pitch (not in the telemetry state; at 5° of pitch a point
   20 m ahead is placed 8 cm long), moving obstacles.
@@ -160,7 +169,8 @@ class Reacquired:
 @dataclass(frozen=True, slots=True)
 class Rejected:
     """A detection not used: ``reason`` is the pose history's (``"empty"``, ``"too_old"``,
-    ``"too_new"``, ``"gap"``), ``"invalid"`` (not finite) or ``"full"`` (``max_tracks``)."""
+    ``"too_new"``, ``"gap"``), ``"invalid"`` (not finite), ``"ground"`` (a ground return) or
+    ``"full"`` (``max_tracks``)."""
 
     t: float
     reason: str
@@ -214,7 +224,7 @@ class Tracker:
     """
 
     def __init__(self, config: TrackerConfig, *, range_sigma_m: float,
-                 frame_period_s: float) -> None:
+                 frame_period_s: float, body_height_m: float = 0.0) -> None:
         if not (math.isfinite(range_sigma_m) and range_sigma_m >= 0):
             msg = f"range_sigma_m must be >= 0, got {range_sigma_m!r}"
             raise ValueError(msg)
@@ -222,6 +232,7 @@ class Tracker:
             msg = f"frame_period_s must be > 0, got {frame_period_s!r}"
             raise ValueError(msg)
         self.config = config
+        self.body_height_m = body_height_m
         self.range_sigma_m = range_sigma_m
         self.frame_period_s = frame_period_s
         self._tan_az = math.tan(math.radians(config.azimuth_sigma_deg))
@@ -239,9 +250,11 @@ class Tracker:
 
     @classmethod
     def from_vehicle(cls, vehicle: VehicleConfig) -> Tracker:
-        """From the vehicle file's ``[tracker]``, ``radar.range_accuracy_m`` and ``camera.fps``."""
+        """From the vehicle file's ``[tracker]``, ``radar.range_accuracy_m``, ``camera.fps``
+        and ``mounting.h_u_m``."""
         return cls(vehicle.tracker, range_sigma_m=vehicle.radar.range_accuracy_m,
-                   frame_period_s=1.0 / vehicle.camera.fps)
+                   frame_period_s=1.0 / vehicle.camera.fps,
+                   body_height_m=vehicle.mounting.h_u_m)
 
     # -- queries ------------------------------------------------------------------------------
 
@@ -285,6 +298,10 @@ class Tracker:
                   *obstacle.position_m[:2])
         if not all(math.isfinite(v) for v in values):
             return [self._reject(t, "invalid", f"non-finite detection {obstacle.as_dict()}")]
+        height = -pose.down_m + self.body_height_m + obstacle.position_m[2]
+        if height < self.config.min_height_m:
+            return [self._reject(t, "ground", f"reflecting point {height:.2f} m above the "
+                                 f"ground (< tracker.min_height_m {self.config.min_height_m})")]
         self._latest_t = max(self._latest_t, t)
         events = self._age(t)
         fused = obstacle.source == "fused"
