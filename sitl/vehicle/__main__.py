@@ -7,13 +7,25 @@ Example (what the test harness does)::
 
 then connect MAVSDK to ``udpout://127.0.0.1:PORT`` (PORT is printed as
 ``{"event": "listening", "port": PORT}`` and written to the status file).
+
+With the world's sensors in the process (radar on a pty, camera as MJPEG over HTTP)::
+
+    python -m sitl.vehicle --vehicle configs/vehicle.toml \
+        --scene sitl/world/scenes/scenario_c.toml --status /tmp/sim/status.json \
+        [--radar-link /tmp/sim/radar] [--no-camera] [--camera-size 480x270] \
+        [--radar-outage 20:23] [--camera-outage 30:33] [--track /tmp/sim/track.csv]
+
+then give avoidd the status file's ``world.radar_link`` as ``[radar] port`` and its
+``world.camera`` as ``[camera]`` (also printed as ``{"event": "world", ...}``).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -23,6 +35,7 @@ from sitl.vehicle.geo import Projection
 from sitl.vehicle.obstacles import Obstacle, load_obstacles, parse_obstacle_arg
 from sitl.vehicle.px4 import PARAMS
 from sitl.vehicle.server import RunOptions, run
+from sitl.world.options import WorldOptions, add_sensor_arguments, camera_options
 
 
 def _floats(text: str, count: int, what: str) -> tuple[float, ...]:
@@ -89,13 +102,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exit-on-stdin-eof", action="store_true",
                    help="exit when stdin closes (so a crashed parent leaves no orphan)")
     p.add_argument("--duration", type=float, help="stop after this many simulated seconds")
+    p.add_argument("--scene", type=Path,
+                   help="scene file (sitl/world/scenes/*.toml): emulate the radar and camera "
+                        "of --vehicle in it from the true pose at every physics step")
+    p.add_argument("--radar-link", type=Path,
+                   help="symlink to the radar's pty (default: 'radar' beside --status, else "
+                        "in the temp directory)")
+    add_sensor_arguments(p)
+    p.add_argument("--track", type=Path,
+                   help="CSV of the true trajectory (t_sim,north_m,east_m,down_m,yaw_deg) at "
+                        "10 Hz of simulated time")
     return p
 
 
+def _world_options(args: argparse.Namespace, parser: argparse.ArgumentParser
+                   ) -> WorldOptions | None:
+    if args.scene is None:
+        if args.radar_link or args.radar_outage or args.camera_outage or args.no_camera:
+            parser.error("--radar-link, --radar-outage, --camera-outage and --no-camera "
+                         "need --scene")
+        return None
+    if args.vehicle is None:
+        parser.error("--scene needs --vehicle (the radar, camera and mounting come from it)")
+    link = args.radar_link
+    if link is None:
+        link = (args.status.parent / "radar" if args.status is not None
+                else Path(tempfile.gettempdir()) / f"avoidd-radar-{os.getpid()}")
+    return WorldOptions(vehicle_path=args.vehicle, scene_path=args.scene, radar_link=link,
+                        seed=args.seed, radar_outages=tuple(args.radar_outage),
+                        camera=camera_options(args))
+
+
 def options_from_args(argv: Sequence[str] | None = None) -> RunOptions:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.speed_factor <= 0:
-        build_parser().error("--speed-factor must be > 0")
+        parser.error("--speed-factor must be > 0")
+    world = _world_options(args, parser)
     limits = Limits()
     if args.vehicle is not None:
         from avoidd.config import load_vehicle
@@ -118,7 +161,7 @@ def options_from_args(argv: Sequence[str] | None = None) -> RunOptions:
     return RunOptions(sim=sim, port=args.port, bind=args.bind, remotes=tuple(args.remote),
                       speed_factor=args.speed_factor, max_stream_hz=args.max_stream_hz,
                       status_path=args.status, exit_on_stdin_eof=args.exit_on_stdin_eof,
-                      duration_s=args.duration)
+                      duration_s=args.duration, world=world, track_path=args.track)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -16,6 +16,14 @@
   :meth:`events`, :meth:`wait_for` / :meth:`wait_for_async` (the latter never blocks the
   event loop) and :meth:`events_async`. The file trails MAVLink by up to 0.1 s of wall time
   (1 s simulated at 10×), so wait for what you expect rather than read it once.
+* With ``world=WorldArgs(vehicle=..., scene=...)`` the simulator runs the world's sensors
+  (``--scene``): the radar's pty link is ``radar`` in the harness's temporary directory and
+  :meth:`SimVehicle.world` returns the status file's ``"world"`` entry (radar link, camera URL
+  and ``[camera]`` table for avoidd, obstacle truth, sensor counters)::
+
+      with SimVehicle(speed_factor=3, world=WorldArgs(VEHICLE, SCENE)) as sim:
+          world = sim.world()
+          reader = RadarReader(world["radar_link"], "ti-mmwave")
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -44,6 +53,34 @@ class SimulatorError(RuntimeError):
     """The simulator did not start, or a wait on its state timed out."""
 
 
+@dataclass(frozen=True, slots=True)
+class WorldArgs:
+    """The world's sensors in the simulator (``python -m sitl.vehicle --scene``): the avoidd
+    vehicle file, the scene file, the camera on or off and its size, outages as
+    ``(start_s, end_s)`` of simulated time, and an optional track CSV."""
+
+    vehicle: Path
+    scene: Path
+    camera: bool = True
+    camera_size: tuple[int, int] = (480, 270)
+    radar_outages: Sequence[tuple[float, float]] = ()
+    camera_outages: Sequence[tuple[float, float]] = ()
+    track: Path | None = None
+
+    def cli(self) -> list[str]:
+        """The simulator's command-line options for this world."""
+        args = ["--vehicle", str(self.vehicle), "--scene", str(self.scene)]
+        if self.camera:
+            args += ["--camera-size", f"{self.camera_size[0]}x{self.camera_size[1]}"]
+        else:
+            args.append("--no-camera")
+        args += [f"--radar-outage={s}:{e}" for s, e in self.radar_outages]
+        args += [f"--camera-outage={s}:{e}" for s, e in self.camera_outages]
+        if self.track is not None:
+            args += ["--track", str(self.track)]
+        return args
+
+
 class SimVehicle:
     """One simulator process (see the module docstring)."""
 
@@ -51,7 +88,8 @@ class SimVehicle:
                  home: tuple[float, float, float] | None = None,
                  params: Mapping[str, float] | None = None,
                  obstacles: Iterable[tuple[float, float, float]] = (),
-                 extra_args: Sequence[str] = (), wait_ready: bool = True,
+                 extra_args: Sequence[str] = (), world: WorldArgs | None = None,
+                 wait_ready: bool = True,
                  ready_timeout: float = 30.0, stop_timeout: float = 5.0) -> None:
         self.speed_factor = speed_factor
         self._args = ["--port", "0", "--speed-factor", str(speed_factor), "--seed", str(seed)]
@@ -61,6 +99,8 @@ class SimVehicle:
             self._args += ["--param", f"{name}={value}"]
         for north, east, radius in obstacles:
             self._args.append(f"--obstacle={north},{east},{radius}")  # "=": north may be negative
+        if world is not None:
+            self._args += world.cli()
         self._args += list(extra_args)
         self._wait_ready = wait_ready
         self._ready_timeout = ready_timeout
@@ -176,6 +216,13 @@ class SimVehicle:
                 raise SimulatorError(f"timed out after {timeout} s waiting for {what}; "
                                      f"state: {_brief(state)}; {self.log_tail()}")
             time.sleep(POLL_S)
+
+    def world(self, timeout: float = 10.0) -> dict[str, Any]:
+        """The status file's ``"world"`` entry (waiting until it is there: it is in the first
+        status the simulator writes; SimulatorError when it never comes)."""
+        world: dict[str, Any] = self.wait_for(lambda s: "world" in s, timeout,
+                                              "the world entry")["world"]
+        return world
 
     async def wait_for_async(self, predicate: Callable[[State], bool], timeout: float,
                              what: str) -> State:

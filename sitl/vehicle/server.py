@@ -13,6 +13,13 @@ dropped and simulated time slips against the wall clock; the status file counts 
 
 The status file is rewritten atomically (``os.replace``) about ten times a second of wall
 time and once more at exit; SIGTERM and SIGINT end the loop cleanly.
+
+With a world (``RunOptions.world``: ``--scene``) the world's sensors
+(:class:`sitl.world.sim_world.SimWorld`) are made before the first status write, so its
+``"world"`` entry (radar link, camera URL and ``[camera]`` table) is there as soon as the
+process listens, and are stepped after every physics step with ``ap.t`` and the true pose
+(``ap.body``): what they see is where the vehicle is at that step. ``track_path`` records the
+true trajectory at 10 Hz of simulated time (:class:`sitl.world.truth.TrackRecorder`).
 """
 
 from __future__ import annotations
@@ -27,10 +34,16 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sitl.vehicle.autopilot import Autopilot, SimConfig
+from sitl.vehicle.dynamics import PointMass
 from sitl.vehicle.link import Link
+
+if TYPE_CHECKING:  # the world imports numpy, OpenCV and avoidd: only when asked for
+    from sitl.world.options import WorldOptions
+    from sitl.world.pose import Pose
+    from sitl.world.sim_world import SimWorld
 
 STEP_S = 0.02
 MAX_CATCH_UP = 50
@@ -50,6 +63,8 @@ class RunOptions:
     status_path: Path | None = None
     exit_on_stdin_eof: bool = False
     duration_s: float | None = None
+    world: WorldOptions | None = None
+    track_path: Path | None = None
 
 
 class _Stop:
@@ -72,6 +87,29 @@ def _say(event: str, **fields: Any) -> None:
     print(json.dumps({"event": event, **fields}), flush=True)
 
 
+def _true_pose(body: PointMass) -> Pose:
+    from sitl.world.pose import Pose
+
+    roll, pitch, yaw = body.attitude()
+    (n, e, d), (vn, ve, vd) = body.pos, body.vel
+    return Pose(n, e, d, yaw, pitch, roll, vn, ve, vd)
+
+
+def _make_world(opts: RunOptions, ap: Autopilot) -> SimWorld | None:
+    """The world of ``opts.world`` (None without one); its events go to stdout and into the
+    autopilot's event log (the status file's ``events``)."""
+    if opts.world is None:
+        return None
+    from sitl.world.sim_world import SimWorld
+
+    def event(line: dict[str, Any]) -> None:
+        fields = {k: v for k, v in line.items() if k != "event"}
+        _say(line["event"], **fields)
+        ap.event(line["event"], **fields)
+
+    return SimWorld(opts.world, event)
+
+
 def run(opts: RunOptions) -> int:
     """Run until signalled (or ``duration_s`` of simulated time); returns the exit status."""
     stop = _Stop()
@@ -84,6 +122,16 @@ def run(opts: RunOptions) -> int:
     ap = Autopilot(opts.sim)
     link = Link(ap, sock, speed_factor=opts.speed_factor, max_stream_hz=opts.max_stream_hz,
                 remotes=opts.remotes)
+    try:
+        world = _make_world(opts, ap)
+    except BaseException:
+        sock.close()
+        raise
+    track = None
+    if opts.track_path is not None:
+        from sitl.world.truth import TrackRecorder
+
+        track = TrackRecorder(opts.track_path)
     sel = selectors.DefaultSelector()
     sel.register(sock, selectors.EVENT_READ, "udp")
     if opts.exit_on_stdin_eof:
@@ -96,9 +144,11 @@ def run(opts: RunOptions) -> int:
                 "seed": opts.sim.seed, "final": final, "lag_events": lag_events,
                 "peers": len(link.peers), "rx_counts": dict(link.rx_counts),
                 "rx_commands": {str(k): v for k, v in sorted(link.rx_commands.items())},
-                **ap.snapshot()}
+                **ap.snapshot(), **({} if world is None else {"world": world.info()})}
 
     _say("listening", port=port, pid=os.getpid())
+    if world is not None:
+        _say("world", **{k: v for k, v in world.info().items() if k != "obstacles"})
     _write_status(opts.status_path, status())
     wall0 = time.monotonic()
     steps = 0
@@ -121,6 +171,11 @@ def run(opts: RunOptions) -> int:
                 ap.step(STEP_S)
                 steps += 1
                 done += 1
+                body = ap.body
+                if world is not None:
+                    world.step(ap.t, _true_pose(body), airborne=ap.armed and not ap.landed)
+                if track is not None:
+                    track.sample(ap.t, body.pos[0], body.pos[1], body.pos[2], body.yaw)
                 link.after_step(now)
             if ap.ready and not announced_ready:
                 announced_ready = True
@@ -131,6 +186,10 @@ def run(opts: RunOptions) -> int:
             if opts.duration_s is not None and ap.t >= opts.duration_s:
                 break
     finally:
+        if track is not None:
+            track.close()
+        if world is not None:
+            world.close()
         _write_status(opts.status_path, status(final=True))
         sel.close()
         sock.close()

@@ -162,6 +162,10 @@ class CameraRenderer:
         st = style if style is not None else Style()
         rng = np.random.default_rng(seed)
         self._xn, self._yn = pixel_grid(self.camera)
+        # The cone holding every pixel ray, for culling parts beside or behind the camera
+        # (pixel_box must test the whole image for a part straddling the camera plane).
+        self._cone = (float(self._xn.min()), float(self._xn.max()),
+                      float(self._yn.min()), float(self._yn.max()))
         # The sky grid: pixel centres that cv2.resize (INTER_LINEAR) maps the coarse image to.
         w, h = width, height
         sw, sh = -(-w // _SKY_STEP), -(-h // _SKY_STEP)
@@ -279,6 +283,17 @@ class CameraRenderer:
         np.clip(frame, 0, 255, out=frame)
         return Layers(frame.astype(np.uint8), labels, depth)
 
+    def _may_see(self, corners: FloatArray) -> bool:
+        """False when the box of ``corners`` (camera frame) lies wholly outside one face of
+        the cone of pixel rays (``x ≥ x_min·z`` …, or behind the camera): no ray can hit it.
+        Exact for a convex box, so nothing visible is culled; it saves the whole-image ray
+        test for a part beside the camera (e.g. standing at the home facing away)."""
+        x, y, z = corners[:, 0], corners[:, 1], corners[:, 2]
+        x_min, x_max, y_min, y_max = self._cone
+        return not (bool((z <= 0).all()) or bool((x < x_min * z).all())
+                    or bool((x > x_max * z).all()) or bool((y < y_min * z).all())
+                    or bool((y > y_max * z).all()))
+
     def _draw_part(self, index: int, cyl: Cylinder, rot: FloatArray, origin: FloatArray,
                    rays: tuple[npt.NDArray[np.float32], ...], img: npt.NDArray[np.float32],
                    labels: npt.NDArray[np.uint8], depth: npt.NDArray[np.float32]) -> None:
@@ -286,7 +301,10 @@ class CameraRenderer:
         corners = np.array([(cyl.east + sx * r, cyl.north + sy * r, z)
                             for sx in (-1, 1) for sy in (-1, 1)
                             for z in (cyl.bottom_up, cyl.top_up)])
-        x0, y0, x1, y1 = pixel_box((corners - origin) @ rot.T, self.camera, margin=2)
+        in_camera = (corners - origin) @ rot.T
+        if not self._may_see(in_camera):
+            return
+        x0, y0, x1, y1 = pixel_box(in_camera, self.camera, margin=2)
         if x0 >= x1 or y0 >= y1:
             return
         d = np.stack([c[y0:y1, x0:x1].astype(np.float64).ravel() for c in rays], axis=-1)

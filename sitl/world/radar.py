@@ -200,6 +200,11 @@ class RadarEmulator:
     def period_s(self) -> float:
         return 1.0 / self.radar.rate_hz
 
+    @property
+    def t_start(self) -> float | None:
+        """The simulated time of the first step (frame 0), None before it."""
+        return self._t_start
+
     # -- time ----------------------------------------------------------------------------------
 
     def step(self, t_s: float, pose: Pose) -> list[EmittedFrame]:
