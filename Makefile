@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m sitl.demo --out build/demo/flight-metrics.json
+	$(BIN)/python -m sitl.demo --out build/demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check avoidd tests sitl

@@ -33,14 +33,15 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from avoidd.config import FieldConfig, VehicleConfig, load_vehicle
 from avoidd.config.models import CameraConfig
-from avoidd.config.writer import to_toml
+from avoidd.config.writer import to_toml, toml_value
 from sitl.vehicle.harness import REPO_ROOT, SimVehicle, WorldArgs
+from sitl.world.scene import Obstacle
 
 DEFAULT_VEHICLE = REPO_ROOT / "configs" / "vehicle.toml"
 #: The simulator's home altitude (AMSL, metres): the paper's field is at about 20 m.
@@ -108,6 +109,16 @@ def write_configs(spec: ClosedLoop, world: dict[str, Any]) -> tuple[Path, Path]:
     field_path = spec.workdir / "field.toml"
     field_path.write_text(to_toml(spec.field), encoding="utf-8")
     return vehicle_path, field_path
+
+
+def scene_toml(name: str, obstacles: Sequence[Obstacle], description: str = "") -> str:
+    """A scene file (``sitl/world/scene.py``) for ``obstacles`` placed about the take-off."""
+    lines = ['kind = "scene"', f"name = {toml_value(name)}",
+             f"description = {toml_value(description)}"]
+    for ob in obstacles:
+        lines += ["", f"[[{ob.kind}]]"]
+        lines += [f"{k} = {toml_value(v)}" for k, v in asdict(ob).items() if k != "kind"]
+    return "\n".join(lines) + "\n"
 
 
 def fly(spec: ClosedLoop) -> Outcome:
