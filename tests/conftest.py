@@ -6,6 +6,7 @@ clone has none, so tests that need it skip with the reason.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,6 +25,31 @@ def field_toml(field: Any) -> str:
     from avoidd.config.writer import to_toml
 
     return to_toml(field)
+
+
+#: A scene for flights that must not meet an obstacle: one pole 200 m north of the home.
+FAR_POLE_SCENE = ('kind = "scene"\nname = "far pole"\n[[pole]]\nname = "far"\n'
+                  "north_m = 200.0\neast_m = 0.0\n")
+
+
+@contextlib.contextmanager
+def world_sim(folder: Path, *, scene_text: str = FAR_POLE_SCENE,
+              **sim_options: Any) -> Iterator[tuple[Any, Path]]:
+    """The simulator with the world's radar and camera (``sitl.vehicle --scene``) and the
+    vehicle file ``avoidd run`` must be given for them (``vehicle.toml`` in ``folder``)."""
+    from avoidd.config import load_vehicle
+    from avoidd.config.writer import to_toml
+    from sitl.closed_loop import avoidd_vehicle
+    from sitl.vehicle.harness import SimVehicle, WorldArgs
+
+    base = ROOT / "configs" / "vehicle.toml"
+    scene = folder / "scene.toml"
+    scene.write_text(scene_text, encoding="utf-8")
+    with SimVehicle(world=WorldArgs(vehicle=base, scene=scene), **sim_options) as sim:
+        vehicle_file = folder / "vehicle.toml"
+        vehicle_file.write_text(to_toml(avoidd_vehicle(load_vehicle(base), sim.world())),
+                                encoding="utf-8")
+        yield sim, vehicle_file
 
 
 def shared_path(*parts: str) -> Path:

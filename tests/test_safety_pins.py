@@ -26,7 +26,7 @@ from avoidd.flight import FlightMode, PositionNed, Vehicle, VehicleState
 from avoidd.flight.spray_run import load_progress, plan_spray_route
 from avoidd.planning.geo import LocalFrame
 from sitl.vehicle.harness import SimVehicle
-from tests.conftest import field_toml
+from tests.conftest import field_toml, world_sim
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEED = 10.0
@@ -182,17 +182,23 @@ def small_field(frame: LocalFrame, length_m: float = 36.0) -> FieldConfig:
 @pytest.mark.flight
 @pytest.mark.asyncio
 @pytest.mark.timeout(60)
-async def test_cli_sigint_holds_and_exits_as_for_sigterm(sim: SimVehicle, tmp_path: Path
-                                                         ) -> None:
-    """``avoidd run`` as a process: SIGINT (Ctrl-C) mid-row → Hold in the air, the shutdown
-    logged, progress kept, exit 1 — as SIGTERM does (``test_spray_run``)."""
+async def test_cli_sigint_holds_and_exits_as_for_sigterm(tmp_path: Path) -> None:
+    """``avoidd run`` as a process (the world's radar and camera, nothing in the way): SIGINT
+    (Ctrl-C) mid-row → Hold in the air, the shutdown logged, progress kept, exit 1 — as SIGTERM
+    does (``test_spray_run``)."""
+    with world_sim(tmp_path, speed_factor=SPEED, seed=31, home=HOME,
+                   params={"COM_OF_LOSS_T": LOSS_T_S}) as (sim, vehicle_file):
+        await _sigint(sim, vehicle_file, tmp_path)
+
+
+async def _sigint(sim: SimVehicle, vehicle_file: Path, tmp_path: Path) -> None:
     field = small_field(LocalFrame(HOME[0], HOME[1]))
     route = plan_spray_route(field, VEHICLE)
     field_file, progress = tmp_path / "field.toml", tmp_path / "progress.json"
     field_file.write_text(field_toml(field), encoding="utf-8")
     cmd = [sys.executable, "-m", "avoidd", "--log-level", "info", "run",
-           "--field", str(field_file), "--connect", sim.url, "--time-scale", str(SPEED),
-           "--progress", str(progress)]
+           "--vehicle", str(vehicle_file), "--field", str(field_file), "--connect", sim.url,
+           "--time-scale", str(SPEED), "--progress", str(progress)]
     proc = await asyncio.create_subprocess_exec(*cmd, stdout=asyncio.subprocess.PIPE,
                                                 stderr=asyncio.subprocess.PIPE)
     try:

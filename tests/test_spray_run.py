@@ -38,7 +38,7 @@ from avoidd.flight.spray_run import (
 from avoidd.planning.coverage import Route
 from avoidd.planning.geo import LocalFrame
 from sitl.vehicle.harness import SimVehicle
-from tests.conftest import field_toml
+from tests.conftest import field_toml, world_sim
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEED = 10.0
@@ -424,15 +424,21 @@ class TestSprayRun:
 @pytest.mark.flight
 @pytest.mark.asyncio
 @pytest.mark.timeout(60)
-async def test_cli_sigterm_holds_and_a_restart_resumes(sim: SimVehicle, tmp_path: Path) -> None:
-    """``avoidd run`` as a process: SIGTERM mid-run → Hold, exit 1; run again → row 1 only."""
+async def test_cli_sigterm_holds_and_a_restart_resumes(tmp_path: Path) -> None:
+    """``avoidd run`` as a process, with the world's radar and camera (nothing in the way):
+    SIGTERM mid-run → Hold, exit 1; run again → row 1 only."""
+    with world_sim(tmp_path, speed_factor=SPEED, seed=7, home=HOME) as (sim, vehicle_file):
+        await _sigterm_and_resume(sim, vehicle_file, tmp_path)
+
+
+async def _sigterm_and_resume(sim: SimVehicle, vehicle_file: Path, tmp_path: Path) -> None:
     cfg, field = vehicle_cfg(), small_field()
     route = route_of(field, cfg)
     field_file, progress = tmp_path / "field.toml", tmp_path / "progress.json"
     field_file.write_text(field_toml(field), encoding="utf-8")
     cmd = [sys.executable, "-m", "avoidd", "--log-level", "info", "run",
-           "--field", str(field_file), "--connect", sim.url, "--time-scale", str(SPEED),
-           "--progress", str(progress)]
+           "--vehicle", str(vehicle_file), "--field", str(field_file), "--connect", sim.url,
+           "--time-scale", str(SPEED), "--progress", str(progress)]
     proc = await asyncio.create_subprocess_exec(*cmd, stdout=asyncio.subprocess.PIPE,
                                                 stderr=asyncio.subprocess.PIPE)
     try:
@@ -451,8 +457,8 @@ async def test_cli_sigterm_holds_and_a_restart_resumes(sim: SimVehicle, tmp_path
         if proc.returncode is None:
             proc.kill()
             await proc.wait()
-    assert proc.returncode == 1
-    assert b"NOT protecting" in err
+    assert proc.returncode == 1, err[-2000:]
+    assert b'"perception.start"' in err  # the sensors were wired in
     shutdown = [json.loads(line) for line in err.splitlines()
                 if line.startswith(b"{") and b'"run.shutdown"' in line]
     assert shutdown[0]["action"] == "hold"
