@@ -15,7 +15,6 @@ Two flights on a two-row strip at 3× (about 45 s of wall time each):
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -50,17 +49,17 @@ def _flight(folder: Path, obstacles: list[Pole | Tree], **options: object) -> Ou
 
 
 @pytest.fixture(scope="module")
-def clean(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Assessment]:
+def clean(tmp_path_factory: pytest.TempPathFactory) -> Assessment:
     pole, tree = place(ROUTE, ((25.0, 0.0, 0.3), (34.0, 0.0, 1.5)))
     obstacles: list[Pole | Tree] = [Pole("pole", pole.north, pole.east, diameter_m=0.3),
                                     Tree("tree", tree.north, tree.east, canopy_diameter_m=1.5)]
-    yield assess(_flight(tmp_path_factory.mktemp("clean"), obstacles), SPEED_FACTOR)
+    return assess(_flight(tmp_path_factory.mktemp("clean"), obstacles), SPEED_FACTOR)
 
 
 @pytest.fixture(scope="module")
-def faulted(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Assessment]:
+def faulted(tmp_path_factory: pytest.TempPathFactory) -> Assessment:
     (pole,) = place(ROUTE, ((25.0, 0.0, 0.3),))
-    yield assess(_flight(tmp_path_factory.mktemp("faulted"),
+    return assess(_flight(tmp_path_factory.mktemp("faulted"),
                          [Pole("pole", pole.north, pole.east, diameter_m=0.3)],
                          camera_outages=(CAMERA_OUT_S,), radar_outages=(RADAR_OUT_S,)),
                  SPEED_FACTOR)
@@ -89,7 +88,7 @@ def test_obstacles_found_by_the_sensors_and_avoided(clean: Assessment) -> None:
     # Planned from motion; row 1 passes 4 m from them, inside the safety radius plus their
     # half width: a second, smaller detour there.
     assert {d["start"] for d in o.metrics["detours"]} == {"motion"}
-    assert [d["row"] for d in o.metrics["detours"]][0] == 0
+    assert o.metrics["detours"][0]["row"] == 0
     assert o.sim_event_kinds()[-1] in ("disarmed", "landed")
     latencies = o.metrics["perception"]["latencies"]
     assert latencies
