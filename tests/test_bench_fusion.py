@@ -56,6 +56,31 @@ class TestReducedRun:
         assert target["at_least"] is True
         assert target["ok"] == (loop["camera_hz"] >= 29.5)
 
+    def test_fusion_loop_cases(self, reduced: tuple[dict[str, Any], Path]) -> None:
+        """Three cases in one run: triggered (raw MJPEG, every frame extracted), beyond (the
+        target past the warning distance: nothing extracted) and the always-decode baseline;
+        the CPU target is judged on the triggered case, the ratio against the baseline."""
+        doc, _ = reduced
+        loop = doc["loop"]
+        cases = loop["cases"]
+        assert set(cases) == {"triggered", "beyond", "baseline"}
+        assert cases["triggered"]["raw_mjpeg"]
+        assert cases["beyond"]["raw_mjpeg"]
+        assert not cases["baseline"]["raw_mjpeg"]
+        assert cases["triggered"]["extractions"] > 0
+        assert cases["baseline"]["extractions"] > 0
+        beyond = cases["beyond"]
+        assert beyond["extractions"] == 0
+        assert beyond["radar_range_m"] > beyond["warning_distance_m"]
+        assert beyond["reasons"].get("beyond_warning", 0) > 0
+        assert loop["cpu_use"] == cases["triggered"]["cpu_use"]
+        assert loop["cpu_ratio"] == pytest.approx(
+            cases["triggered"]["cpu_use"] / cases["baseline"]["cpu_use"])
+        (target,) = [t for t in doc["targets"] if t["name"].startswith("fusion loop CPU")]
+        assert target["at_least"] is False
+        assert target["limit"] == 35.0
+        assert target["value"] == pytest.approx(100 * loop["cpu_use"])
+
     def test_document_keys(self, reduced: tuple[dict[str, Any], Path]) -> None:
         """The JSON has the table, photos, speed, targets and notes, and is written to --out."""
         doc, out = reduced
@@ -90,9 +115,9 @@ class TestReducedRun:
                 100 * abs(s["distance_m"] - g["distance_m"]) / g["distance_m"])
 
     def test_speed_and_targets(self, reduced: tuple[dict[str, Any], Path]) -> None:
-        """Speed is one-thread median ms with CPU use; six targets (four of accuracy, one of
-        time, the loop's rate), each judged on its value; none for the distance, which is the
-        radar's own noise."""
+        """Speed is one-thread median ms with CPU use; seven targets (four of accuracy, one of
+        time, the loop's rate and CPU use), each judged on its value; none for the distance,
+        which is the radar's own noise."""
         doc, _ = reduced
         sp = doc["speed"]
         assert sp["frames"] == 5
@@ -101,7 +126,7 @@ class TestReducedRun:
         assert sp["median_ms"] > 0
         assert 0 < sp["cpu_use"] <= 1.5
         names = [t["name"] for t in doc["targets"]]
-        assert len(names) == 6
+        assert len(names) == 7
         assert not [n for n in names if n.startswith("distance")]
         assert doc["radar_noise"]["range_sigma_m"] == fusion.RANGE_SIGMA_M
         for t in doc["targets"]:

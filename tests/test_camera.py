@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import dataclasses
 import itertools
 import json
 import threading
@@ -17,9 +16,11 @@ from structlog.testing import capture_logs
 
 from avoidd.cli.ctl import main as avoidctl
 from avoidd.errors import CameraError
+from avoidd.sensors import camera as camera_module
 from avoidd.sensors.camera import (
     Camera,
     CameraFrame,
+    FrameDecodeError,
     gstreamer_available,
     gstreamer_in_build,
     is_gstreamer_pipeline,
@@ -65,7 +66,7 @@ class TestCapture:
         assert before <= stamps[0] <= time.monotonic()
         assert all(f.image.shape == (H, W, 3) for f in frames)
         assert not frames[0].image.flags.writeable
-        with pytest.raises(dataclasses.FrozenInstanceError):
+        with pytest.raises(AttributeError):
             frames[0].seq = 0  # type: ignore[misc]
 
     @pytest.mark.asyncio
@@ -155,6 +156,112 @@ class TestCapture:
         assert len(mismatches) == 1
         assert mismatches[0]["got"] == f"{W}x{H}"
         assert mismatches[0]["expected"] == "1920x1080"
+
+
+def write_video(path: Path, fourcc: str) -> Path:
+    """The ``video`` fixture's frames (grey level 20·i) with another codec."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*fourcc), 30.0, (W, H))
+    assert writer.isOpened(), f"this OpenCV cannot write {fourcc}"
+    for i in range(N):
+        writer.write(np.full((H, W, 3), 20 * i, np.uint8))
+    writer.release()
+    return path
+
+
+class TestRawMjpeg:
+    @pytest.mark.asyncio
+    async def test_frames_carry_jpeg_and_decode_lazily(self, video: Path) -> None:
+        """An MJPG file is read raw: frames hold JPEG bytes and are not decoded until asked
+        (the first after the open is, for the size check); asked twice, decoded once."""
+        async with Camera(str(video), max_fps=100.0, width=W, height=H) as cam:
+            frames = await take(cam, 5)
+            assert cam.stats.raw
+        later = [f for f in frames if f.seq > 1]
+        assert later
+        for f in later:
+            assert f.jpeg is not None
+            assert camera_module.is_jpeg(f.jpeg)
+            assert not f.decoded
+            assert f.decodes == 0
+        f = later[0]
+        image = f.image
+        assert f.image is image
+        assert f.decodes == 1
+        assert f.decoded
+        assert image.shape == (H, W, 3)
+        assert not image.flags.writeable
+        assert float(image.mean()) == pytest.approx(20 * (f.seq - 1), abs=3)
+
+    @pytest.mark.asyncio
+    async def test_contour_image_is_the_luma(self, video: Path) -> None:
+        """contour_image() decodes the luma only, once, as three equal channels whose Eq. 5 grey
+        is what the colour image gives; a decoded frame gives its image."""
+        async with Camera(str(video), max_fps=100.0) as cam:
+            frames = await take(cam, 4)
+        f = frames[-1]
+        grey = f.contour_image()
+        assert f.contour_image() is grey
+        assert f.decodes == 1
+        assert not f.decoded
+        assert grey.shape == (H, W, 3)
+        assert not grey.flags.writeable
+        assert (grey[..., 0] == grey[..., 1]).all()
+        assert (grey[..., 1] == grey[..., 2]).all()
+        colour = f.image  # asked for afterwards: the colour is decoded too
+        assert f.decodes == 2
+        eq5 = cv2.transform(colour, np.array([[0.114, 0.587, 0.299]], np.float32))
+        assert np.abs(eq5.astype(int) - grey[..., 0]).max() <= 1
+        assert f.contour_image() is colour
+
+    @pytest.mark.asyncio
+    @pytest.mark.parametrize("fourcc", ["mp4v", "XVID"])
+    async def test_other_codecs_are_decoded(self, tmp_path: Path, fourcc: str) -> None:
+        """A non-MJPEG file is read decoded as before: image at hand, no JPEG bytes."""
+        path = write_video(tmp_path / f"clip-{fourcc}.avi", fourcc)
+        async with Camera(str(path), max_fps=100.0) as cam:
+            frames = await take(cam, 4)
+            assert not cam.stats.raw
+        assert all(f.decoded and f.jpeg is None and f.decodes == 0 for f in frames)
+        assert all(f.image.shape == (H, W, 3) for f in frames)
+        assert frames[-1].contour_image() is frames[-1].image
+
+    @pytest.mark.asyncio
+    async def test_raw_off_decodes_every_frame(self, video: Path) -> None:
+        """raw_mjpeg=False: the old path, every frame decoded in the thread."""
+        async with Camera(str(video), max_fps=100.0, raw_mjpeg=False) as cam:
+            frames = await take(cam, 3)
+            assert not cam.stats.raw
+        assert all(f.decoded and f.jpeg is None for f in frames)
+
+    @pytest.mark.asyncio
+    async def test_failed_raw_check_falls_back_to_decoded(
+            self, video: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        """When the first raw packet fails the check, the source is reopened decoded at once:
+        logged, no loss counted, and it stays decoded across later reopens."""
+        monkeypatch.setattr(camera_module, "is_jpeg", lambda packet: False)
+        with capture_logs() as logs:
+            async with Camera(str(video), max_fps=100.0, reopen_min_s=0.05) as cam:
+                frames = await take(cam, N + 3)  # past the end of the file: lost, reopened
+                stats = cam.stats
+        assert not stats.raw
+        assert stats.lost >= 1
+        assert stats.reopened >= 1
+        assert all(f.decoded and f.jpeg is None for f in frames)
+        unavailable = [e for e in logs if e["event"] == "camera.raw_unavailable"]
+        assert len(unavailable) == 1
+        assert "not a JPEG" in unavailable[0]["reason"]
+        lost = [e for e in logs if e["event"] == "camera.lost"]
+        assert all(e["reason"] == "end of file" for e in lost)
+
+    def test_corrupt_jpeg_raises_where_decoded(self) -> None:
+        """Bytes that do not decode raise FrameDecodeError on access; a frame needs data."""
+        frame = CameraFrame(1.0, 1, jpeg=np.frombuffer(b"\xff\xd8\xff\xe0nonsense", np.uint8))
+        with pytest.raises(FrameDecodeError):
+            _ = frame.image
+        with pytest.raises(FrameDecodeError):
+            frame.contour_image()
+        with pytest.raises(ValueError, match="needs an image"):
+            CameraFrame(1.0, 1)
 
 
 class TestLossAndReopen:

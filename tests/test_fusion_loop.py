@@ -21,7 +21,7 @@ from avoidd.config.models import CameraConfig, VehicleConfig
 from avoidd.perception.loop import FusionLoop
 from avoidd.perception.projection import Extrinsics, scale_camera
 from avoidd.perception.timesync import FusionParams
-from avoidd.sensors.camera import Camera
+from avoidd.sensors.camera import Camera, CameraFrame
 from avoidd.sensors.radar import PAPER_RADAR_FOV, RadarReader, RadarTarget
 from sitl.radar_encoder import nra24_cycle
 from tests.conftest import ROOT
@@ -110,7 +110,55 @@ def params(vehicle: VehicleConfig) -> FusionParams:
                         fov=PAPER_RADAR_FOV, stale_after_s=0.1)
 
 
+class Recording:
+    """A camera that remembers the frames it hands to the loop."""
+
+    def __init__(self, camera: Camera) -> None:
+        self.camera = camera
+        self.frames: list[CameraFrame] = []
+
+    async def next_frame(self, timeout: float | None = 1.0) -> CameraFrame:
+        frame = await self.camera.next_frame(timeout=timeout)
+        self.frames.append(frame)
+        return frame
+
+
 class TestFusionLoop:
+    @pytest.mark.asyncio
+    async def test_only_extracted_frames_are_decoded(self, vehicle: VehicleConfig,
+                                                     small_camera: CameraConfig, clip: Path,
+                                                     pty_link: tuple[int, Path]) -> None:
+        """The MJPG clip is read raw: with the radar target beyond the warning distance no
+        frame is decoded (but the first after the open, checked by the camera); inside it,
+        every extracted frame is decoded once, and extraction still finds the column."""
+        master, link = pty_link
+        async with (radar_stream(master),
+                    RadarReader(str(link), "nra24", stale_after_s=0.1) as radar,
+                    Camera(str(clip), loop=True, max_fps=30.0) as camera):
+            recording = Recording(camera)
+            async with FusionLoop(recording, radar, params=params(vehicle),
+                                  extrinsics=Extrinsics.from_config(vehicle.mounting),
+                                  camera_config=small_camera) as fusion:
+                fusion.set_warning_distance(RANGE_M - 1.0)
+                await until(lambda: fusion.stats.reasons.get("beyond_warning", 0) >= 8)
+                assert camera.stats.raw
+                beyond = list(recording.frames)
+                fusion.set_warning_distance(RANGE_M + 1.0)
+                extracted = fusion.stats.extracted
+                await until(lambda: fusion.stats.extracted >= extracted + 6)
+                inside = recording.frames[len(beyond) + 1:-1]  # one each side may straddle
+                latest = fusion.latest
+        assert fusion.stats.extracted >= 6
+        skipped = [f for f in beyond if f.seq > 1]
+        assert skipped
+        assert all(f.decodes == 0 for f in skipped)
+        assert inside
+        assert all(f.decodes == 1 for f in inside if f.seq > 1)
+        assert latest is not None
+        assert latest.source == "fused"
+        assert latest.range_m == pytest.approx(RANGE_M)
+
+
     @pytest.mark.asyncio
     async def test_obstacles_from_real_sensors(self, vehicle: VehicleConfig,
                                                small_camera: CameraConfig, clip: Path,

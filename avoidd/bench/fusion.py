@@ -46,9 +46,9 @@ includes the crossarm).
 **Speed.** Median wall time of one :func:`~avoidd.perception.contour.extract` on a 1920×1080
 frame (the 3 m hover scene, whose search window is the widest), OpenCV held to one thread, and
 the CPU use over that loop (process CPU time / wall time); the whole-frame search is timed for
-comparison. The time-fusion loop (§2.2.2: radar at 90 Hz, fused at the camera's 30 Hz, the
-≥ 29.5 Hz target) is not part of this benchmark: it belongs to the camera and time-fusion loop,
-another part of the project.
+comparison. The time-fusion loop on real sensors (§2.2.2: radar at 90 Hz, fused at the
+camera's 30 Hz; the ≥ 29.5 Hz and < 35 % of one core targets) is run by
+:mod:`avoidd.bench.fusion_loop`, whose cases and baseline this report prints.
 """
 
 from __future__ import annotations
@@ -366,6 +366,9 @@ def targets(hover: dict[str, Any], timing: dict[str, Any], loop: dict[str, Any] 
     if loop is not None:
         out.append(Target("fusion loop rate, radar at 90 Hz, camera 30 fps, 1920×1080",
                           loop["camera_hz"], fusion_loop.TARGET_HZ, "Hz", at_least=True))
+        out.append(Target("fusion loop CPU use, target inside the warning distance (every frame "
+                          "decoded and extracted), % of one core",
+                          100 * loop["cpu_use"], 100 * fusion_loop.CPU_TARGET, "%"))
     return out
 
 
@@ -409,13 +412,30 @@ def run(vehicle: VehicleConfig, *, seeds: int = 10, with_standing: bool = True,
             "Diameters given the radar-only fallback width (an outline never seen from both "
             "sides) are counted, and left out of the mean diameter error: they are the "
             "conservative size, never an undersizing.",
-            "Fusion loop: real RadarReader on a pty at 90 Hz with a target inside the warning "
-            "distance (extraction on every frame), real Camera replaying rendered 1920×1080 "
-            "MJPG at 30 fps, the FusionLoop between them; CPU use counts every thread.",
+            "Fusion loop: real RadarReader on a pty at 90 Hz, real Camera replaying rendered "
+            "1920×1080 MJPG at 30 fps, the FusionLoop between them with the warning distance "
+            "set as the daemon sets it; CPU use counts every thread (the pty's radar writer "
+            "too). Cases: 'triggered', the target inside the warning distance (every frame "
+            "decoded and extracted; the camera reads the MJPEG raw and only extracted frames "
+            "are decoded); 'beyond', the target beyond it (nothing decoded); 'baseline', "
+            "'triggered' with every frame decoded in the camera thread as before raw reading, "
+            "measured in the same run: the CPU ratio is triggered / baseline.",
             "Photos: no radar and no calibration; 'aimed' stands in for a radar bearing at the "
             "annotated pole's centre column, 'blind' searches the whole image.",
         ],
     }
+
+
+def _loop_case(name: str, lp: dict[str, Any]) -> str:
+    """One line of the fusion loop section: a case's rate, extractions and CPU use."""
+    mean = lp["extract_ms_mean"]
+    mode = "raw MJPEG, decode on extraction" if lp.get("raw_mjpeg") else "decode every frame"
+    return (f"  {name:<9} target {lp.get('radar_range_m', 0.0):>4.1f} m, {mode}: camera "
+            f"{lp['camera_hz']:.2f} Hz processed, radar {lp['radar_hz']:.1f} Hz received, "
+            f"{lp['extractions']} extractions (decode + extract "
+            f"{'-' if mean is None else f'{mean:.2f}'} ms mean, {lp['extract_ms_max']:.2f} ms "
+            f"max), camera frames dropped {lp['camera_dropped']}, CPU use "
+            f"{100 * lp['cpu_use']:.1f} % of one core")
 
 
 def format_report(doc: dict[str, Any]) -> str:
@@ -475,13 +495,12 @@ def format_report(doc: dict[str, Any]) -> str:
                  f"whole-frame search {sp['full_frame_median_ms']:.2f} ms")
     lp = doc.get("loop")
     if lp is not None:
-        mean = lp["extract_ms_mean"]
-        lines.append(f"\nFusion loop ({lp['image']}, {lp['seconds']:.1f} s): camera "
-                     f"{lp['camera_hz']:.2f} Hz processed, radar {lp['radar_hz']:.1f} Hz received, "
-                     f"{lp['extractions']} extractions ("
-                     f"{'-' if mean is None else f'{mean:.2f}'} ms mean, "
-                     f"{lp['extract_ms_max']:.2f} ms max), camera frames dropped "
-                     f"{lp['camera_dropped']}, CPU use {100 * lp['cpu_use']:.0f} % of one core")
+        lines.append(f"\nFusion loop ({lp['image']}, {lp['seconds']:.1f} s a case, warning "
+                     f"distance {lp['warning_distance_m']:.1f} m)")
+        lines.extend(_loop_case(name, case) for name, case in lp.get("cases", {"": lp}).items())
+        if "cpu_ratio" in lp:
+            lines.append(f"  CPU use triggered / baseline: {lp['cpu_ratio']:.2f} "
+                         f"(target: triggered < {100 * lp['cpu_target']:.0f} % of one core)")
     lines.append("  * distance is the radar's range: its error is the injected radar noise, "
                  "not the method's (not a target)")
     lines.append("\nTargets")

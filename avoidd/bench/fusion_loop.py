@@ -1,12 +1,25 @@
-"""The fusion loop's rate on real parts (§2.2.2): radar at 90 Hz, camera at 30 fps, 1920×1080.
+"""The fusion loop's rate and CPU on real parts (§2.2.2): 90 Hz radar, 30 fps 1920×1080 camera.
 
-A pty pair carries NRA24 frames from the simulator's encoder at 90 Hz with the paper's column
-3 m ahead, so every camera frame triggers extraction (the worst case); the camera replays an
+A pty pair carries NRA24 frames from the simulator's encoder at 90 Hz; the camera replays an
 MJPG file of rendered 1920×1080 column scenes at 30 fps through the real capture thread; the
-real :class:`~avoidd.perception.loop.FusionLoop` pairs and extracts. Reported: camera frames
-processed per second (target ≥ 29.5 Hz), radar frames received per second, extractions and
-their time, camera frames dropped, and the process's CPU use over the run (CPU seconds of all
-threads per wall second: 1.0 is one full core).
+real :class:`~avoidd.perception.loop.FusionLoop` pairs and extracts, its warning distance set
+with :meth:`~avoidd.perception.loop.FusionLoop.set_warning_distance` as the daemon sets it.
+Three cases, run one after the other in the same process:
+
+* ``triggered``: the paper's column RANGE_M ahead, inside the warning distance, so every
+  camera frame is decoded and extracted (the worst case); the camera reads the MJPEG raw and
+  the loop decodes what it extracts (:mod:`avoidd.sensors.camera`, "Raw MJPEG");
+* ``beyond``: the radar target BEYOND_RANGE_M ahead, beyond the warning distance: no frame is
+  extracted, so none is decoded;
+* ``baseline``: ``triggered`` with the camera decoding every frame in its thread
+  (``raw_mjpeg=False``), the path before raw reading: the reference the speed-up is a ratio
+  of, measured in the same run rather than quoted from another day or machine.
+
+Reported per case: camera frames processed per second (target ≥ 29.5 Hz), radar frames received
+per second, extractions and their time (decoding included), camera frames dropped, and the
+process's CPU use (CPU seconds of all threads per wall second: 1.0 is one full core; the
+radar writer of the pty is in the process too, a small part). Targets: the rate, and the
+triggered case's CPU use under CPU_TARGET of one core.
 """
 
 from __future__ import annotations
@@ -37,7 +50,14 @@ from sitl.radar_encoder import nra24_cycle
 RADAR_HZ = 90.0
 CAMERA_FPS = 30.0
 RANGE_M = 3.0
+BEYOND_RANGE_M = 12.0
+#: Extraction range set on the loop, as the daemon sets its planning horizon; any value between
+#: RANGE_M and BEYOND_RANGE_M gives the same two cases (extract every frame, or none).
+WARNING_M = 8.0
 TARGET_HZ = 29.5
+#: The fusion issue's target: the triggered loop under 35 % of one core on this machine.
+CPU_TARGET = 0.35
+CASES = ("triggered", "beyond", "baseline")
 
 
 def write_clip(path: Path, vehicle: VehicleConfig, frames: int, body_height_m: float, *,
@@ -63,8 +83,9 @@ def write_clip(path: Path, vehicle: VehicleConfig, frames: int, body_height_m: f
 
 
 @contextlib.asynccontextmanager
-async def _radar_on_pty(folder: Path) -> AsyncIterator[Path]:
-    """A pty whose slave (reached through a link) receives NRA24 cycles at RADAR_HZ.
+async def _radar_on_pty(folder: Path, range_m: float) -> AsyncIterator[Path]:
+    """A pty whose slave (reached through a link) receives NRA24 cycles at RADAR_HZ, with one
+    target ``range_m`` ahead.
 
     The master is non-blocking and a cycle that does not fit in the pty's buffer is dropped,
     as a UART drops what nobody reads: a blocking write here would stop the event loop that
@@ -78,7 +99,7 @@ async def _radar_on_pty(folder: Path) -> AsyncIterator[Path]:
     async def write() -> None:
         period = 1.0 / RADAR_HZ
         due = time.monotonic()
-        frame = nra24_cycle([RadarTarget(RANGE_M, 0.0)])
+        frame = nra24_cycle([RadarTarget(range_m, 0.0)])
         while True:
             with contextlib.suppress(BlockingIOError):
                 os.write(master, frame)
@@ -94,25 +115,27 @@ async def _radar_on_pty(folder: Path) -> AsyncIterator[Path]:
             await task
         os.close(master)
         os.close(slave)
+        link.unlink()  # the next case links its own pty here
 
 
-async def _measure(vehicle: VehicleConfig, clip: Path, folder: Path, seconds: float
-                   ) -> dict[str, Any]:
-    params = FusionParams(warning_distance_m=vehicle.avoidance.warning_distance_m + 0.5,
+async def _measure(vehicle: VehicleConfig, clip: Path, folder: Path, seconds: float, *,
+                   range_m: float, raw_mjpeg: bool) -> dict[str, Any]:
+    params = FusionParams(warning_distance_m=vehicle.avoidance.warning_distance_m,
                           fov=FieldOfView(), stale_after_s=vehicle.radar.stale_after_s)
-    async with (_radar_on_pty(folder) as link,
+    async with (_radar_on_pty(folder, range_m) as link,
                 RadarReader(str(link), "nra24", stale_after_s=vehicle.radar.stale_after_s)
                 as radar,
-                Camera(str(clip), loop=True, max_fps=CAMERA_FPS) as camera,
+                Camera(str(clip), loop=True, max_fps=CAMERA_FPS, raw_mjpeg=raw_mjpeg) as camera,
                 FusionLoop(camera, radar, params=params,
                            extrinsics=Extrinsics.from_config(vehicle.mounting),
                            camera_config=vehicle.camera,
                            contour=ContourParams.for_radar(vehicle.radar)) as fusion):
+        fusion.set_warning_distance(WARNING_M)
         await radar.wait_fresh()
         await asyncio.sleep(0.5)  # let the camera thread reach its pace
         s0 = fusion.stats
         frames0, radar0, extracted0 = s0.frames, s0.radar_frames, s0.extracted
-        ms0 = s0.extract_ms_total
+        ms0, reasons0 = s0.extract_ms_total, dict(s0.reasons)
         wall0, cpu0 = time.monotonic(), time.process_time()
         await asyncio.sleep(seconds)
         wall, cpu = time.monotonic() - wall0, time.process_time() - cpu0
@@ -120,13 +143,16 @@ async def _measure(vehicle: VehicleConfig, clip: Path, folder: Path, seconds: fl
         extracted = s.extracted - extracted0
         return {
             "seconds": wall,
+            "radar_range_m": range_m,
+            "warning_distance_m": fusion.params.warning_distance_m,
+            "raw_mjpeg": camera.stats.raw,
             "camera_hz": (s.frames - frames0) / wall,
             "radar_hz": (s.radar_frames - radar0) / wall,
             "extractions": extracted,
             "extract_ms_mean": (s.extract_ms_total - ms0) / extracted if extracted else None,
             "extract_ms_max": s.extract_ms_max,
             "fused": s.fused,
-            "reasons": dict(s.reasons),
+            "reasons": {k: v - reasons0.get(k, 0) for k, v in s.reasons.items()},
             "camera_dropped": camera.stats.dropped,
             "cpu_use": cpu / wall,
             "image": f"{vehicle.camera.width}x{vehicle.camera.height}",
@@ -137,9 +163,19 @@ async def _measure(vehicle: VehicleConfig, clip: Path, folder: Path, seconds: fl
 
 def measure(vehicle: VehicleConfig, *, seconds: float = 5.0, clip_frames: int = 8,
             body_height_m: float = 1.0) -> dict[str, Any]:
-    """Run the loop for ``seconds`` on freshly rendered frames; return its numbers."""
+    """Run the loop ``seconds`` in each case (module docstring) on freshly rendered frames.
+
+    The triggered case's numbers are the document's top level (as before the cases); the
+    cases are under ``"cases"``, and ``"cpu_ratio"`` is triggered over baseline CPU use."""
     with tempfile.TemporaryDirectory(prefix="avoidd-fusion-loop-") as tmp:
         folder = Path(tmp)
         clip = folder / "column.avi"
         write_clip(clip, vehicle, clip_frames, body_height_m, seconds=seconds + 2.0)
-        return asyncio.run(_measure(vehicle, clip, folder, seconds))
+        settings = {"triggered": (RANGE_M, True), "beyond": (BEYOND_RANGE_M, True),
+                    "baseline": (RANGE_M, False)}
+        cases = {name: asyncio.run(_measure(vehicle, clip, folder, seconds, range_m=r,
+                                            raw_mjpeg=raw))
+                 for name, (r, raw) in settings.items()}
+    triggered, baseline = cases["triggered"], cases["baseline"]
+    return {**triggered, "cases": cases, "cpu_target": CPU_TARGET,
+            "cpu_ratio": triggered["cpu_use"] / baseline["cpu_use"]}

@@ -55,7 +55,7 @@ from avoidd.perception.contour import ContourParams, extract_obstacle, radar_onl
 from avoidd.perception.obstacle import Obstacle
 from avoidd.perception.projection import Extrinsics
 from avoidd.perception.timesync import Decision, FusionParams, RadarHistory, decide
-from avoidd.sensors.camera import CameraFrame
+from avoidd.sensors.camera import CameraFrame, FrameDecodeError
 from avoidd.sensors.radar.base import RadarFrame
 
 log = structlog.get_logger()
@@ -283,13 +283,28 @@ class FusionLoop:
         self.latest = obstacle
 
     async def _extract(self, frame: CameraFrame, decision: Decision) -> None:
+        """Decode (when the frame came raw, see :mod:`avoidd.sensors.camera`) and extract in a
+        worker thread. Only frames that get here are decoded: the decision before it needed
+        the receipt time alone, so frames beyond the warning distance cost no decoding. The
+        frame gives the greyscale the extraction uses (:meth:`CameraFrame.contour_image`), not
+        the colour image it would throw away; ``extract_ms`` counts decoding and extraction.
+        A frame that does not decode is skipped (reason ``"undecodable"``), as a dropped one."""
         target = decision.target
         assert target is not None
+
+        def work() -> Obstacle:
+            return extract_obstacle(
+                frame.contour_image(), target.range_m, target.azimuth_rad,
+                extrinsics=self._extrinsics, camera=self._camera_config, params=self._contour,
+                elevation_rad=target.elevation_rad, t=frame.t_rx)
+
         t0 = time.perf_counter()
-        obstacle = await asyncio.to_thread(
-            extract_obstacle, frame.image, target.range_m, target.azimuth_rad,
-            extrinsics=self._extrinsics, camera=self._camera_config, params=self._contour,
-            elevation_rad=target.elevation_rad, t=frame.t_rx)
+        try:
+            obstacle = await asyncio.to_thread(work)
+        except FrameDecodeError as err:
+            self.stats.reasons["undecodable"] = self.stats.reasons.get("undecodable", 0) + 1
+            log.warning("fusion.frame_undecodable", seq=frame.seq, error=str(err))
+            return
         ms = (time.perf_counter() - t0) * 1e3
         stats = self.stats
         stats.extracted += 1

@@ -3,7 +3,7 @@
 ::
 
     async with Camera("/dev/video0", width=1920, height=1080, fps=30.0) as cam:
-        frame = await cam.next_frame(timeout=1.0)   # CameraFrame(t_rx, seq, image)
+        frame = await cam.next_frame(timeout=1.0)   # CameraFrame: t_rx, seq, image
 
 The monocular camera is the second sensor of the paper's fusion (Remote Sens. 2021, 13, 3364,
 §2.2; Table 1: 1920×1080 at 30 fps). Its time fusion (§2.2.2) uses the camera as the slow
@@ -50,6 +50,25 @@ of a file is a loss like any other: ``camera.lost`` (reason ``"end of file"``), 
 after the backoff, so the file plays again from the start. A file is read as fast as it
 decodes; ``max_fps`` paces reading (``max_fps=30`` replays a 30 fps recording in real time).
 
+Raw MJPEG. Decoding a 1920×1080 JPEG costs more CPU than anything else the fusion loop does
+with a frame it does not extract (FFmpeg's decoder: ~9 ms a frame here, a quarter of a core at
+30 fps), and the loop's decision (:func:`~avoidd.perception.timesync.decide`) needs only the
+frame's receipt time. So with ``raw_mjpeg=True`` (the default) an MJPEG source is read
+undecoded: the frame carries the JPEG bytes (:attr:`CameraFrame.jpeg`) and decodes on demand
+(:attr:`CameraFrame.image`, :meth:`CameraFrame.contour_image`), in whichever thread asks,
+once. This holds where OpenCV can hand over the compressed packet: the FFmpeg backend (files
+such as AVI MJPG, and HTTP ``multipart/x-mixed-replace`` streams, the simulator's camera) with
+``CAP_PROP_FORMAT = -1``, and the V4L2 backend with ``CAP_PROP_CONVERT_RGB = 0`` when the
+device already delivers MJPG (OpenCV picks YUYV before MJPG when both are offered; the camera
+is not switched). Everything else is read decoded, as before: other codecs (the FOURCC is
+checked first, since FFmpeg's raw mode cannot be switched off again), GStreamer pipelines and
+other backends. The first frame after every (re)open is decoded in the thread and checked — a
+JPEG, of the capture's reported size, decodable by ``cv2.imdecode`` — and if it is not, raw
+mode is given up for this source (``camera.raw_unavailable``): the capture is reopened decoded
+at once, without a loss being counted. :attr:`CameraStats.raw` says which mode the capture is
+in. A frame whose bytes later fail to decode raises :class:`FrameDecodeError` where it is
+decoded (the fusion loop skips that frame).
+
 Close. ``aclose()`` (``__aexit__``) stops the thread, waits for it without blocking the loop
 (up to ``close_timeout_s``; a read stuck in a driver is left to the daemon thread, which
 releases the capture when the read returns) and joins it; a second call does nothing more.
@@ -94,17 +113,126 @@ _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 _GSTREAMER_BUILD = re.compile(r"^\s*GStreamer:\s*(\S+)", re.MULTILINE)
 _NETWORK_TIMEOUT_MS = 5000
 _FPS_WINDOW = 30  # frames over which the measured rate is averaged: one second at 30 fps
+# Codec tags of plain (one JPEG a frame) Motion-JPEG: AVI/V4L2 "MJPG", FFmpeg's codec name
+# "mjpeg" when a stream has no tag (its first four letters), QuickTime photo-JPEG "jpeg".
+MJPEG_FOURCCS = frozenset({"MJPG", "mjpe", "JPEG", "jpeg"})
 
 
-@dataclass(frozen=True, slots=True, eq=False)
+class FrameDecodeError(ValueError):
+    """A raw frame's JPEG bytes do not decode (a corrupt packet): that frame has no image."""
+
+
+def _decode(jpeg: npt.NDArray[np.uint8], flags: int) -> npt.NDArray[np.uint8]:
+    """``cv2.imdecode`` of a JPEG packet, read-only; FrameDecodeError when it yields nothing."""
+    try:
+        image = cv2.imdecode(jpeg, flags)
+    except cv2.error as err:
+        raise FrameDecodeError(f"JPEG frame does not decode: {err}") from err
+    if image is None:
+        raise FrameDecodeError(f"JPEG frame of {jpeg.size} bytes does not decode")
+    image.setflags(write=False)
+    return np.asarray(image, dtype=np.uint8)
+
+
+def is_jpeg(packet: npt.NDArray[np.uint8]) -> bool:
+    """Whether a raw packet is a JPEG: bytes (one row) starting with the SOI marker FF D8."""
+    return (packet.dtype == np.uint8 and packet.ndim <= 2 and packet.size >= 4
+            and (packet.ndim == 1 or packet.shape[0] == 1)
+            and int(packet.flat[0]) == 0xFF and int(packet.flat[1]) == 0xD8)
+
+
 class CameraFrame:
     """One image: ``t_rx`` is ``time.monotonic()`` when it was read, ``seq`` counts the frames
-    read since open (from 1, across reopens; a gap means frames were dropped), ``image`` is
-    the read-only array OpenCV returned (BGR, H×W×3 for a colour source)."""
+    read since open (from 1, across reopens; a gap means frames were dropped).
 
-    t_rx: float
-    seq: int
-    image: npt.NDArray[np.uint8]
+    :attr:`image` is the read-only BGR array (H×W×3 for a colour source). A frame read raw from
+    an MJPEG source (module docstring, "Raw MJPEG") holds only the JPEG bytes, :attr:`jpeg`,
+    and decodes :attr:`image` the first time it is asked for, once, whichever thread asks (a
+    lock makes a second asker wait for the first decode instead of repeating it): a frame
+    nobody looks at costs no decoding. :attr:`decodes` counts the decodes done.
+    """
+
+    __slots__ = ("_decodes", "_grey", "_image", "_jpeg", "_lock", "_seq", "_t_rx")
+
+    def __init__(self, t_rx: float, seq: int, image: npt.NDArray[np.uint8] | None = None, *,
+                 jpeg: npt.NDArray[np.uint8] | None = None) -> None:
+        if image is None and jpeg is None:
+            msg = "a CameraFrame needs an image or the JPEG bytes of one"
+            raise ValueError(msg)
+        self._t_rx = t_rx
+        self._seq = seq
+        self._jpeg = jpeg
+        if image is not None:
+            image.setflags(write=False)
+        self._image = image
+        self._grey: npt.NDArray[np.uint8] | None = None
+        self._decodes = 0
+        self._lock = threading.Lock()
+
+    # Read-only, as the frozen dataclass this was: a frame is shared by threads.
+    @property
+    def t_rx(self) -> float:
+        return self._t_rx
+
+    @property
+    def seq(self) -> int:
+        return self._seq
+
+    @property
+    def jpeg(self) -> npt.NDArray[np.uint8] | None:
+        """The JPEG bytes (one row) of a frame read raw, else None."""
+        return self._jpeg
+
+    @property
+    def decoded(self) -> bool:
+        """Whether :attr:`image` is at hand without decoding (a decoded source, or done)."""
+        return self._image is not None
+
+    @property
+    def decodes(self) -> int:
+        """How many times this frame's JPEG bytes were decoded (0: never looked at)."""
+        return self._decodes
+
+    @property
+    def image(self) -> npt.NDArray[np.uint8]:
+        """The BGR image, read-only; a raw frame decodes it now, the first time only."""
+        image = self._image
+        if image is not None:
+            return image
+        with self._lock:
+            if self._image is None:
+                assert self._jpeg is not None  # __init__ refuses a frame with neither
+                self._decodes += 1
+                self._image = _decode(self._jpeg, cv2.IMREAD_COLOR)
+            return self._image
+
+    def contour_image(self) -> npt.NDArray[np.uint8]:
+        """What contour extraction needs of this frame, at the least decoding: :attr:`image`
+        when it is at hand, else the JPEG's luma as a BGR image of three equal channels.
+
+        Extraction uses nothing of its image but the Eq. 5 grey ``0.299 R + 0.587 G + 0.114 B``
+        (:func:`avoidd.perception.contour.grayscale`), and Eq. 5 of three equal channels is
+        that channel. A JPEG stores exactly that grey: JFIF's luma is ``Y = 0.299 R + 0.587 G +
+        0.114 B`` of the camera's pixels, and the colour comes as two separate chroma planes.
+        Decoding only the luma (``IMREAD_GRAYSCALE``) skips the chroma and the colour
+        conversion, half the decode time; the grey differs from Eq. 5 of the decoded colour
+        image only by the rounding of the colour round trip (a grey level at most). Cached like
+        :attr:`image`; asking for :attr:`image` afterwards decodes the colour as well.
+        """
+        image = self._image
+        if image is not None:
+            return image
+        with self._lock:
+            if self._image is not None:
+                return self._image
+            if self._grey is None:
+                assert self._jpeg is not None
+                self._decodes += 1
+                luma = _decode(self._jpeg, cv2.IMREAD_GRAYSCALE)
+                grey = np.asarray(cv2.cvtColor(luma, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
+                grey.setflags(write=False)
+                self._grey = grey
+            return self._grey
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,7 +241,8 @@ class CameraStats:
 
     ``frames_read`` counts every frame the thread read, ``dropped`` those replaced in the slot
     before being taken, ``lost`` and ``reopened`` the losses and successful reopens, ``fps``
-    the rate measured over the last 30 frames (None before two frames).
+    the rate measured over the last 30 frames (None before two frames), ``raw`` whether the
+    capture delivers JPEG bytes that frames decode on demand (module docstring, "Raw MJPEG").
     """
 
     frames_read: int
@@ -121,6 +250,7 @@ class CameraStats:
     lost: int
     reopened: int
     fps: float | None
+    raw: bool = False
 
 
 def is_gstreamer_pipeline(source: str) -> bool:
@@ -189,7 +319,8 @@ class Camera:
     ``width``, ``height`` and ``fps`` are requested from devices and checked (size only)
     against what arrives; ``loop`` replays a file source endlessly; ``max_fps`` limits the
     read rate; ``reopen_min_s`` .. ``reopen_max_s`` bound the reopen backoff;
-    ``close_timeout_s`` bounds how long ``aclose()`` waits for the thread.
+    ``close_timeout_s`` bounds how long ``aclose()`` waits for the thread; ``raw_mjpeg=False``
+    decodes every frame in the thread, as before raw reading (the benchmark's baseline).
     """
 
     def __init__(
@@ -204,6 +335,7 @@ class Camera:
         reopen_min_s: float = 0.1,
         reopen_max_s: float = 5.0,
         close_timeout_s: float = 5.0,
+        raw_mjpeg: bool = True,
     ) -> None:
         self.source = str(source)
         self.kind = source_kind(self.source)
@@ -221,6 +353,7 @@ class Camera:
         self.fps = fps
         self.loop = loop
         self.max_fps = max_fps
+        self.raw_mjpeg = raw_mjpeg
         self._reopen_min_s = reopen_min_s
         self._reopen_max_s = reopen_max_s
         self._close_timeout_s = close_timeout_s
@@ -236,8 +369,10 @@ class Camera:
         self._reopened = 0
         self._fps: float | None = None
         self._failure: CameraError | None = None
+        self._raw = False  # the open capture delivers JPEG packets
         # Thread-only.
         self._cap: Any = None
+        self._raw_refused = False  # raw mode failed its check on this source: never again
         self._stamps: deque[float] = deque(maxlen=_FPS_WINDOW + 1)
         # Loop-only.
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -345,7 +480,7 @@ class Camera:
     @property
     def stats(self) -> CameraStats:
         return CameraStats(frames_read=self._seq, dropped=self._dropped, lost=self._lost,
-                           reopened=self._reopened, fps=self._fps)
+                           reopened=self._reopened, fps=self._fps, raw=self._raw)
 
     # -- loop side of the hand-off ---------------------------------------------------------------
 
@@ -388,7 +523,7 @@ class Camera:
                      backend=self._cap.getBackendName(),
                      width=int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
                      height=int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
-                     fps=round(float(self._cap.get(cv2.CAP_PROP_FPS)), 3))
+                     fps=round(float(self._cap.get(cv2.CAP_PROP_FPS)), 3), raw=self._raw)
             self._to_loop(self._resolve_open, None)
             self._pump()
         except Exception as err:  # an OpenCV or programming error: report it, don't vanish
@@ -418,7 +553,25 @@ class Camera:
                                 (cv2.CAP_PROP_FPS, self.fps)):
                 if value is not None:
                     cap.set(prop, float(value))
+        self._raw = self.raw_mjpeg and not self._raw_refused and self._enable_raw(cap)
         return cap
+
+    @staticmethod
+    def _enable_raw(cap: Any) -> bool:
+        """Switch an MJPEG capture to handing over the JPEG bytes; False (and left decoding)
+        for other codecs and backends. The FOURCC is checked before anything is switched,
+        because FFmpeg's raw mode cannot be switched off on an open capture."""
+        tag = int(cap.get(cv2.CAP_PROP_FOURCC))
+        fourcc = bytes((tag >> shift) & 0xFF for shift in (0, 8, 16, 24)).decode("latin-1")
+        if fourcc not in MJPEG_FOURCCS:
+            return False
+        backend = cap.getBackendName()
+        if backend == "FFMPEG":
+            return bool(cap.set(cv2.CAP_PROP_FORMAT, -1)) and cap.get(cv2.CAP_PROP_FORMAT) == -1
+        if backend == "V4L2":
+            return (bool(cap.set(cv2.CAP_PROP_CONVERT_RGB, 0))
+                    and cap.get(cv2.CAP_PROP_CONVERT_RGB) == 0)
+        return False
 
     def _why_not_opened(self) -> str:
         if self.kind == "file":
@@ -453,16 +606,24 @@ class Camera:
                     return
                 period = 1.0 / self.max_fps
                 due = now + period if due is None or due < now - period else due + period
-            ok, image, reason = self._read()
+            data, reason = self._read()
+            t_rx = time.monotonic()
             if self._stop.is_set():
                 return
-            if ok:
-                assert image is not None
+            if data is not None:
+                image = None if self._raw else data
+                if fresh and self._raw:
+                    image, why = self._check_raw(data)
+                    if image is None:
+                        if not self._decode_from_now_on(why):
+                            return
+                        continue  # fresh: the reopened capture's first frame is checked
                 if fresh:
+                    assert image is not None
                     self._check_size(image)
                     fresh = False
                 since_open += 1
-                self._deliver(image)
+                self._deliver(t_rx, image, data if self._raw else None)
                 continue
             if self.loop and since_open > 0 and self._rewind():
                 since_open = 0
@@ -473,21 +634,53 @@ class Camera:
             since_open = 0
             fresh = True
 
-    def _read(self) -> tuple[bool, npt.NDArray[np.uint8] | None, str]:
+    def _read(self) -> tuple[npt.NDArray[np.uint8] | None, str]:
+        """One frame (BGR, or the JPEG bytes in raw mode), or None and why the read failed."""
         try:
-            ok, image = self._cap.read()
+            ok, data = self._cap.read()
         except cv2.error as err:
-            return False, None, f"read failed: {err}"
-        if ok and image is not None:
-            return True, image, ""
+            return None, f"read failed: {err}"
+        if ok and data is not None:
+            return data, ""
         reason = "end of file" if self.kind == "file" else "read failed: no frame"
-        return False, None, reason
+        return None, reason
 
-    def _deliver(self, image: npt.NDArray[np.uint8]) -> None:
-        t_rx = time.monotonic()
-        image.setflags(write=False)
+    def _check_raw(self, packet: npt.NDArray[np.uint8]
+                   ) -> tuple[npt.NDArray[np.uint8] | None, str]:
+        """The first raw packet after an open, decoded: the image when it is a JPEG of the
+        capture's size, else None and why (an MJPEG flavour imdecode does not read, e.g.
+        two interlaced fields a frame)."""
+        if not is_jpeg(packet):
+            return None, f"packet is not a JPEG ({packet.dtype} {packet.shape})"
+        try:
+            image = _decode(packet, cv2.IMREAD_COLOR)
+        except FrameDecodeError as err:
+            return None, str(err)
+        width = int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        height = int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        got_h, got_w = image.shape[:2]
+        if width > 0 and height > 0 and (got_w, got_h) != (width, height):
+            return None, f"JPEG is {got_w}x{got_h}, the capture says {width}x{height}"
+        return image, ""
+
+    def _decode_from_now_on(self, why: str) -> bool:
+        """Give raw mode up for this source and reopen it decoded; False when stopped before
+        it could be reopened."""
+        log.warning("camera.raw_unavailable", source=self.source, reason=why)
+        self._raw_refused = True
+        self._release()
+        self._raw = False
+        try:
+            self._cap = self._open_capture()
+        except CameraError as err:
+            self._lose(f"reopen without raw mode failed: {err.reason}")
+            return self._reopen()
+        return True
+
+    def _deliver(self, t_rx: float, image: npt.NDArray[np.uint8] | None,
+                 jpeg: npt.NDArray[np.uint8] | None) -> None:
         self._seq += 1
-        frame = CameraFrame(t_rx=t_rx, seq=self._seq, image=image)
+        frame = CameraFrame(t_rx=t_rx, seq=self._seq, image=image, jpeg=jpeg)
         with self._lock:
             if self._slot is not None:
                 self._dropped += 1
