@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
-from collections.abc import Callable, Coroutine
+from collections.abc import Awaitable, Callable, Coroutine
 from typing import Any, Generic, TypeVar
 
 import structlog
@@ -12,6 +12,37 @@ import structlog
 log = structlog.get_logger()
 
 T = TypeVar("T")
+
+
+async def wait_for(aw: Awaitable[T], timeout: float | None) -> T:
+    """``asyncio.wait_for`` that never loses a cancellation.
+
+    Before Python 3.12, ``asyncio.wait_for`` returns the inner result when the caller is
+    cancelled at the moment the inner awaitable completes (CPython gh-86296): a ``while True``
+    loop around ``wait_for(event.wait(), t)`` with an event set 50 times a second then ignores
+    ``cancel()``, and whoever awaits it — a shutdown on SIGTERM — waits forever (seen: a closed
+    loop run's perception task outlived its run by 8 minutes). Here the cancellation always
+    propagates (the inner task is cancelled and its outcome retrieved); a timeout raises
+    ``TimeoutError`` (which is ``asyncio.TimeoutError`` from 3.11) after cancelling it.
+    """
+    task = asyncio.ensure_future(aw)
+    task.add_done_callback(_retrieve)
+    try:
+        done, _ = await asyncio.wait({task}, timeout=timeout)
+    except asyncio.CancelledError:
+        task.cancel()
+        raise
+    if not done:
+        task.cancel()
+        raise asyncio.TimeoutError
+    return task.result()
+
+
+def _retrieve(task: asyncio.Future[Any]) -> None:
+    """Mark a finished task's exception as retrieved (it is re-raised or deliberately
+    dropped by :func:`wait_for`), so asyncio does not log it as never retrieved."""
+    if not task.cancelled():
+        task.exception()
 
 
 class TaskOwner:

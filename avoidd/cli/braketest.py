@@ -65,6 +65,7 @@ from typing import Any, TextIO
 
 import structlog
 
+from avoidd._aio import wait_for
 from avoidd.cli._common import positive_float, positive_int
 from avoidd.config import VehicleConfig, load_vehicle
 from avoidd.errors import AvoiddError, ConfigError, FlightError
@@ -474,7 +475,7 @@ class BrakeTest:
             self.out.action = "none: on the ground"
         else:
             try:
-                await asyncio.wait_for(self.v.hold(), HOLD_TIMEOUT_S)
+                await wait_for(self.v.hold(), HOLD_TIMEOUT_S)
                 self.out.action = "Hold: the vehicle hovers where it is; the pilot takes over"
             except (FlightError, asyncio.TimeoutError) as err:
                 self.out.action = f"Hold failed ({err}); PX4's failsafes are the backstop"

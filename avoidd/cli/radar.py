@@ -31,6 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from avoidd._aio import wait_for
 from avoidd.cli._common import positive_float, positive_int
 from avoidd.errors import SensorError
 from avoidd.sensors.radar import RadarFrame, RadarReader, RadarTarget, decoder_for, protocol_names
@@ -132,7 +133,7 @@ async def _stream(
                     return
 
         with contextlib.suppress(asyncio.TimeoutError):  # --duration elapsed
-            await asyncio.wait_for(consume(), timeout=args.duration)
+            await wait_for(consume(), timeout=args.duration)
 
 
 class _Printer:

@@ -102,6 +102,7 @@ from typing import Any
 
 import structlog
 
+from avoidd._aio import wait_for
 from avoidd.config import FieldConfig, VehicleConfig, check_field_against_vehicle
 from avoidd.errors import AvoiddError, FlightError
 from avoidd.flight.avoidance import (
@@ -577,7 +578,7 @@ class SprayRun:
                 raise FlightError("mission", "TIMEOUT", f"not finished in {MISSION_TIMEOUT_S} s")
             self._wake.clear()
             with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), MONITOR_PERIOD_S)
+                await wait_for(self._wake.wait(), MONITOR_PERIOD_S)
 
     async def _hold_blind(self) -> str | None:
         """Hold while blind (module docstring); None once resumed, else why the run ended."""
@@ -617,7 +618,7 @@ class SprayRun:
                 clear_since = None
             self._wake.clear()
             with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(self._wake.wait(), MONITOR_PERIOD_S)
+                await wait_for(self._wake.wait(), MONITOR_PERIOD_S)
         record["blind_s"] = round((loop.time() - started) * self._time_scale, 3)
         record["outcome"] = "resumed"
         log.info("run.blind_resume", reason=reason, blind_s=record["blind_s"], item=self._next)
@@ -801,7 +802,7 @@ class SprayRun:
         else:
             action = "hold"
             try:
-                await asyncio.wait_for(self._hold_and_pump_off(), SHUTDOWN_TIMEOUT_S)
+                await wait_for(self._hold_and_pump_off(), SHUTDOWN_TIMEOUT_S)
             except (FlightError, asyncio.TimeoutError) as err:
                 action = f"hold failed ({err}); PX4 failsafes are the backstop"
         new = RunState.STOPPED if reason == "cancelled" else RunState.HELD

@@ -76,7 +76,7 @@ from mavsdk.plugins.offboard import (
 )
 from mavsdk.plugins.telemetry import Telemetry
 
-from avoidd._aio import DropOldestQueue, TaskOwner
+from avoidd._aio import DropOldestQueue, TaskOwner, wait_for
 from avoidd.errors import FlightError
 from avoidd.flight.mission_items import MissionPlan, RawItem, Waypoint, build_mission
 from avoidd.flight.state import (
@@ -276,7 +276,7 @@ class Vehicle:
                 raise FlightError(f"wait: {what}", "TIMEOUT", f"not within {timeout:.1f} s; "
                                   f"last state: {_describe(state)}")
             with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(changed.wait(), remaining)
+                await wait_for(changed.wait(), remaining)
 
     def _check_usable(self) -> None:
         if self._tasks is not None and self._tasks.failure is not None:
@@ -306,7 +306,7 @@ class Vehicle:
         loop = asyncio.get_running_loop()
         limit = self._call_timeout if timeout is None else timeout
         try:
-            return await asyncio.wait_for(loop.run_in_executor(self._executor, fn), limit)
+            return await wait_for(loop.run_in_executor(self._executor, fn), limit)
         except asyncio.TimeoutError as err:
             raise FlightError(operation, "TIMEOUT", f"no answer within {limit:.1f} s") from err
         except MavsdkError as err:

@@ -96,6 +96,7 @@ import numpy as np
 import numpy.typing as npt
 import structlog
 
+from avoidd._aio import wait_for
 from avoidd.config.models import CameraConfig
 from avoidd.errors import CameraError
 
@@ -435,7 +436,7 @@ class Camera:
         self._stop.set()
         if not self._exited.done():
             try:
-                await asyncio.wait_for(asyncio.shield(self._exited), self._close_timeout_s)
+                await wait_for(asyncio.shield(self._exited), self._close_timeout_s)
             except asyncio.TimeoutError:
                 log.warning("camera.close_timeout", source=self.source,
                             waited_s=self._close_timeout_s)
@@ -473,7 +474,7 @@ class Camera:
             if remaining is not None and remaining <= 0:
                 raise TimeoutError(late)
             try:
-                await asyncio.wait_for(self._ready.wait(), remaining)
+                await wait_for(self._ready.wait(), remaining)
             except asyncio.TimeoutError:
                 raise TimeoutError(late) from None
 
