@@ -54,6 +54,37 @@ class TestPlanDetour:
         assert d.rejoin_ne[1] > 33.0 + 1.5 + INFLATE
         assert d.min_clearance_m > INFLATE
 
+    @pytest.mark.parametrize("pole_east", [24.0, 26.5])
+    def test_gentle_rejoin(self, pole_east: float) -> None:
+        """With ``rejoin_angle_deg`` the last leg meets the row at no more than that angle
+        (the shortest path comes back at 45°), still clear of the inflated obstacle, the
+        rejoin point moved down the row to make it so."""
+        pole = Circle(0.0, pole_east, 0.15)
+        steep = detour((0.0, 14.0), EAST_ROW, [pole])
+        gentle = detour((0.0, 14.0), EAST_ROW, [pole], rejoin_angle_deg=20.0)
+
+        def last_angle(d: object) -> float:
+            (n0, e0), (n1, e1) = d.waypoints_ne[-2], d.waypoints_ne[-1]  # type: ignore[attr-defined]
+            return math.degrees(math.atan2(abs(n1 - n0), abs(e1 - e0)))
+
+        assert last_angle(steep) > 30.0
+        assert last_angle(gentle) <= 20.0 + 1e-6
+        assert gentle.rejoin_ne[0] == pytest.approx(0.0, abs=1e-9)  # on the row line
+        assert gentle.rejoin_ne[1] > steep.rejoin_ne[1]
+        assert gentle.rejoin_along_m == pytest.approx(gentle.rejoin_ne[1])
+        assert gentle.min_clearance_m > INFLATE
+        assert gentle.waypoints_ne[:2] == steep.waypoints_ne[:2]
+
+    def test_gentle_rejoin_kept_steep_when_the_row_ends(self) -> None:
+        """No room down the row for a gentle leg (the row ends just past the obstacle): the
+        plan is the shortest path's."""
+        short = Row(index=0, line=0, start_ned=(0.0, 0.0), end_ned=(0.0, 31.0))
+        pole = Circle(0.0, 24.0, 0.15)
+        steep = detour((0.0, 14.0), short, [pole])
+        gentle = detour((0.0, 14.0), short, [pole], rejoin_angle_deg=5.0)
+        assert gentle.waypoints_ne == steep.waypoints_ne
+        assert gentle.rejoin_along_m == steep.rejoin_along_m
+
     def test_stays_inside_the_field(self) -> None:
         """With the row along the field's edge the detour goes round on the inside."""
         field = [(-1.0, -5.0), (-1.0, 105.0), (14.0, 105.0), (14.0, -5.0)]

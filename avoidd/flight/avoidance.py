@@ -117,6 +117,11 @@ STALL_TIMEOUT_S = 20.0
 #: 0.1 m below the safety radius on one seed of three; the allowance keeps that budget out of
 #: the safety margin, which stays for what avoidd cannot measure (obstacle size error, §4).
 TRACKING_ALLOWANCE_M = 0.5
+#: The steepest angle at which a detour's last leg meets the row, degrees (planning.detour,
+#: step 5). Our choice: the 45° of the grid's shortest path left 2.5 m of overshoot at 3 m/s in
+#: the closed-loop Scenario A; a 20° leg is one the approach legs showed PX4 tracks within
+#: 0.3 m.
+REJOIN_ANGLE_DEG = 20.0
 
 #: A coroutine run before each setpoint is sent (index, setpoint): an observation point, and
 #: the fault-injection point for the stalled-producer test.
@@ -370,7 +375,8 @@ class AvoidanceExecutor:
             start, row, list(obstacles), resolution_m=av.grid_resolution_m,
             extent_m=av.grid_extent_m, inflation_m=self.inflation_m,
             method=av.planner_method, field_ne=self._field_ne, zones_ne=self._zones_ne,
-            reach_m=self._cfg.airframe.wheelbase_m / 2 if escape else None)
+            reach_m=self._cfg.airframe.wheelbase_m / 2 if escape else None,
+            rejoin_angle_deg=REJOIN_ANGLE_DEG)
 
     def _note_plan(self, record: DetourRecord, detour: Detour, row_index: int) -> None:
         av = self._cfg.avoidance

@@ -21,7 +21,12 @@ spraying and the obstacles in the local NED frame (metres), :func:`plan_detour`:
    (:func:`~avoidd.planning.flown.flown_path`: the polyline flown is within about 2 % of the
    8-connected optimum where ``improved``'s own path is 3–5 % over it) and turns its waypoints
    (start, turning points, goal) into (north, east) metres. :attr:`Detour.plan` keeps the
-   method's own plan (expansions, turns) for the record.
+   method's own plan (expansions, turns) for the record;
+5. with ``rejoin_angle_deg``, eases the way back onto the row (:func:`_gentle_rejoin`): the
+   shortest path returns to the row as steeply as the obstacles allow (45° in the 8-connected
+   grid), a turn a vehicle at 3 m/s overshoots by metres; the last leg is re-aimed at a rejoin
+   point further down the row so that it meets the row at no more than that angle, from the
+   earliest turning point whose straight leg to it stays in free cells.
 
 The grid guarantee of the rasteriser carries over: every point of every segment between two
 waypoints lies in free cells, so it is farther than ``inflation_m`` from every obstacle
@@ -97,6 +102,7 @@ def plan_detour(
     field_ne: Sequence[NE] | None = None,
     zones_ne: Sequence[Sequence[NE]] = (),
     reach_m: float | None = None,
+    rejoin_angle_deg: float | None = None,
 ) -> Detour:
     """Plan the detour from ``position_ne`` around ``obstacles`` back onto ``row``.
 
@@ -152,6 +158,10 @@ def plan_detour(
     waypoints = tuple(frame.centre(c) for c in flown.waypoints)
     if escape is not None:
         waypoints = (position_ne, *waypoints)
+    if rejoin_angle_deg is not None:
+        limit = min(row.length_m, along0 + ahead - frame.resolution_m)
+        waypoints, rejoin_along = _gentle_rejoin(waypoints, frame, blocked, start_row, d,
+                                                 rejoin_along, limit, rejoin_angle_deg)
     return Detour(
         waypoints_ne=waypoints,
         rejoin_ne=waypoints[-1],
@@ -267,6 +277,40 @@ def _rejoin(frame: GridFrame, blocked: npt.NDArray[np.bool_], row: Row, start_ro
     end = frame.cell_of(*(start_row + min(along, limit) * d))
     raise NoPathError(frame.cell_of(*(start_row + along0 * d)), end, method="detour", expanded=0,
                       reason="no free rejoin point on the row inside the planning grid")
+
+
+def _gentle_rejoin(waypoints: tuple[NE, ...], frame: GridFrame, blocked: npt.NDArray[np.bool_],
+                   start_row: np.ndarray, d: np.ndarray, rejoin_along: float, limit: float,
+                   angle_deg: float) -> tuple[tuple[NE, ...], float]:
+    """Step 5 of the module docstring: the waypoints with the last leg meeting the row at no
+    more than ``angle_deg``, and the new rejoin point's distance along the row (unchanged when
+    no turning point has a free straight leg to a rejoin point within ``limit``)."""
+    tan = math.tan(math.radians(angle_deg))
+    if len(waypoints) < 3 or not tan > 0:
+        return waypoints, rejoin_along
+    for k in range(1, len(waypoints) - 1):
+        corner = np.array(waypoints[k])
+        rel = corner - start_row
+        s = float(np.dot(rel, d))
+        t = abs(float(rel[0] * -d[1] + rel[1] * d[0]))
+        along = max(rejoin_along, s + t / tan)
+        if along > limit + 1e-9:
+            continue
+        target = start_row + along * d
+        rejoin = (float(target[0]), float(target[1]))
+        if _free_segment(frame, blocked, waypoints[k], rejoin):
+            return (*waypoints[:k + 1], rejoin), along
+    return waypoints, rejoin_along
+
+
+def _free_segment(frame: GridFrame, blocked: npt.NDArray[np.bool_], a: NE, b: NE) -> bool:
+    """Every point of the segment (sampled at a quarter cell) in a free cell of the grid."""
+    n = max(1, math.ceil(math.dist(a, b) / (frame.resolution_m / 4)))
+    for k in range(n + 1):
+        cell = frame.cell_of(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n)
+        if not frame.contains(cell) or blocked[cell]:
+            return False
+    return True
 
 
 def _polyline_clearance(points: Sequence[NE], obstacles: Sequence[Circle], res: float) -> float:
