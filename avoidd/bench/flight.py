@@ -94,15 +94,17 @@ class StripResult:
 
 
 def strip_field(home_lat: float, home_lon: float, *, speed_mps: float,
-                length_m: float = 60.0, name: str = "avoidance strip") -> FieldConfig:
-    """A ``STRIP_WIDTH_M`` × ``length_m`` east–west field whose east end is at the home."""
+                length_m: float = 60.0, name: str = "avoidance strip",
+                altitude_m: float = 2.0) -> FieldConfig:
+    """A ``STRIP_WIDTH_M`` × ``length_m`` east–west field whose east end is at the home,
+    sprayed at ``altitude_m``."""
     frame = LocalFrame(home_lat, home_lon)
     half = STRIP_WIDTH_M / 2
     corners = [(-half, -length_m + 2.0), (-half, 2.0), (half, 2.0), (half, -length_m + 2.0)]
     return FieldConfig(
         kind="field", name=name,
         boundary=tuple(frame.to_geodetic(n, e)[:2] for n, e in corners),
-        exclusion_zones=(), spray_altitude_m=2.0, speed_mps=speed_mps, swath_width_m=4.0,
+        exclusion_zones=(), spray_altitude_m=altitude_m, speed_mps=speed_mps, swath_width_m=4.0,
         row_heading_deg=270.0, headland_margin_m=2.0,
         takeoff=GeoPoint(lat=home_lat, lon=home_lon))
 

@@ -11,7 +11,7 @@ from typing import Any
 
 import structlog
 
-from avoidd.bench import figure
+from avoidd.bench import experiments, figure
 from avoidd.bench import flight as flight_bench
 from avoidd.bench import fusion as fusion_bench
 from avoidd.bench import planner as planner_bench
@@ -68,17 +68,30 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     _output_arguments(f, "fusion-bench.json")
     f.set_defaults(handler=_fusion)
     g = which.add_parser(
-        "flight", help="avoidance flights at 1–6 m/s against the simulator; stopping, trigger "
-                       "and passing distances; JSON",
-        description="Fly Scenario C (a pole and a tree 9 m apart on a row) at each speed "
-                    "against the simulated vehicle, avoiding from motion and braking first, "
-                    "and print stopping distance (model, simulator), trigger distance, minimum "
-                    "distance to each obstacle and how the detour started.")
+        "flight", help="the paper's flight experiments closed-loop (Table 6: scenarios A-C x "
+                       "FPC 1-3, then 4-6 m/s); --injected: the speed sweep with reported "
+                       "obstacles; JSON",
+        description="Fly §2.6's scenarios against the simulated world and vehicle with avoidd "
+                    "run finding the obstacles with its own radar and camera, and print Table 6 "
+                    "(minimum distance, trajectory offset) beside the paper's, detection ranges, "
+                    "estimate errors and latencies, with the targets. --injected flies "
+                    "Scenario C at --speeds with the obstacles reported at take-off instead "
+                    "(stopping, trigger and passing distances, from motion and braking first).")
+    g.add_argument("--scenarios", nargs="+", default=["A", "B", "C"], choices=["A", "B", "C"],
+                   help="scenarios of §2.6 (A B C)")
+    g.add_argument("--fpc", type=int, nargs="+", default=[1, 2, 3], choices=[1, 2, 3],
+                   help="flight parameter combinations (1 2 3)")
+    g.add_argument("--repeats", type=int, default=3, help="seeds per scenario and FPC (3)")
+    g.add_argument("--fast", type=float, nargs="*", default=[4.0, 5.0, 6.0],
+                   help="then Scenario C at these speeds, m/s (4 5 6; none to skip)")
+    g.add_argument("--injected", action="store_true",
+                   help="the speed sweep with obstacles reported at take-off (no sensors)")
     g.add_argument("--speeds", type=float, nargs="+", default=[1, 2, 3, 4, 5, 6],
-                   help="ground speeds, m/s (1 2 3 4 5 6)")
-    g.add_argument("--speed-factor", type=float, default=5.0,
-                   help="simulated seconds per wall second (5)")
-    g.add_argument("--seed", type=int, default=1, help="simulator seed (1)")
+                   help="--injected: ground speeds, m/s (1 2 3 4 5 6)")
+    g.add_argument("--speed-factor", type=float, default=None,
+                   help="simulated seconds per wall second (3 closed-loop: the camera's limit; "
+                        "5 with --injected)")
+    g.add_argument("--seed", type=int, default=1, help="--injected: simulator seed (1)")
     g.add_argument("--config", type=Path, default=_DEFAULT_VEHICLE,
                    help="vehicle file (default: configs/vehicle.toml of the checkout)")
     _output_arguments(g, "flight-bench.json")
@@ -127,16 +140,25 @@ def _fusion(args: argparse.Namespace) -> int:
 
 
 def _flight(args: argparse.Namespace) -> int:
-    if not args.speed_factor > 0 or any(not v > 0 for v in args.speeds):
-        print("avoidd bench flight: --speeds and --speed-factor must be > 0", file=sys.stderr)
+    factor = args.speed_factor if args.speed_factor is not None else (
+        5.0 if args.injected else 3.0)
+    if not factor > 0 or any(not v > 0 for v in [*args.speeds, *args.fast]) \
+            or args.repeats < 1:
+        print("avoidd bench flight: speeds and --speed-factor must be > 0, --repeats >= 1",
+              file=sys.stderr)
         return 2
     vehicle = _vehicle(args, "flight")
     if vehicle is None:
         return 2
-    doc = flight_bench.run(vehicle, speeds=args.speeds, speed_factor=args.speed_factor,
-                           seed=args.seed)
     out: Path = args.out
-    return _publish(doc, args, out / "flight-bench.json", flight_bench.format_report)
+    if args.injected:
+        doc = flight_bench.run(vehicle, speeds=args.speeds, speed_factor=factor,
+                               seed=args.seed)
+        return _publish(doc, args, out / "flight-bench.json", flight_bench.format_report)
+    runs = experiments.plan(scenarios=args.scenarios, fpcs=args.fpc, repeats=args.repeats,
+                            fast=args.fast)
+    doc = experiments.run(vehicle, args.config, runs=runs, speed_factor=factor, out=out)
+    return _publish(doc, args, out / "flight-bench.json", experiments.format_report)
 
 
 def _vehicle(args: argparse.Namespace, bench: str) -> VehicleConfig | None:
