@@ -66,7 +66,7 @@ from typing import Any
 import structlog
 
 from avoidd._aio import TaskOwner
-from avoidd.config import FieldConfig, VehicleConfig
+from avoidd.config import FieldConfig, SensingConfig, VehicleConfig
 from avoidd.errors import AvoiddError, FlightError
 from avoidd.flight.spray_run import RunResult, RunState, SprayRun, plan_spray_route
 from avoidd.flight.state import PositionNed, VehicleState
@@ -117,6 +117,67 @@ class Health:
 
 class SensorsSilentError(AvoiddError):
     """A sensor opened but delivered nothing at start: the run must not begin blind."""
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """One judgement of the sensors: why the run is blind (None: it can see), whether the
+    operator must take over, and the transitions to log (event name, fields)."""
+
+    blind: str | None
+    for_operator: bool
+    events: tuple[tuple[str, dict[str, Any]], ...] = ()
+
+
+class SensorJudge:
+    """Health samples → the run's blind verdict and the transitions ("blind is not clear", the
+    module docstring). Pure: the caller passes the time (wall seconds).
+
+    The radar counts as lost when it has been stale for ``sensing.radar_lost_after_s`` of
+    flight (``/ time_scale`` of wall time against a simulator) beyond its own
+    ``stale_after_s``, or at once when its port is gone; the camera when the fusion loop says
+    it is silent (``sensing.camera_timeout_s``)."""
+
+    def __init__(self, sensing: SensingConfig, *, radar_only_width_m: float,
+                 time_scale: float = 1.0) -> None:
+        self.sensing = sensing
+        self.radar_only_width_m = radar_only_width_m
+        self.time_scale = time_scale
+        self._radar_bad_since: float | None = None
+        self._last: Health | None = None
+
+    def judge(self, health: Health, now: float) -> Verdict:
+        policy = self.sensing
+        if not health.radar_ok:
+            since = self._radar_bad_since = self._radar_bad_since or now
+            grace = policy.radar_lost_after_s / self.time_scale
+            if health.radar == "stale" and now - since < grace:
+                health = Health("ok", health.camera)  # stale, not yet lost
+        else:
+            self._radar_bad_since = None
+        before, self._last = self._last, health
+        events: list[tuple[str, dict[str, Any]]] = []
+        if before is None or before.radar_ok != health.radar_ok:
+            if not health.radar_ok:
+                events.append(("sensing.radar_lost", {"radar": health.radar,
+                                                      "action": policy.radar_lost}))
+            elif before is not None:
+                events.append(("sensing.radar_back",
+                               {"action": f"resume after {policy.resume_after_s:g} s"}))
+        if before is None or before.camera_ok != health.camera_ok:
+            if not health.camera_ok:
+                events.append(("sensing.camera_lost", {
+                    "action": policy.camera_lost,
+                    "radar_only_width_m": self.radar_only_width_m}))
+            elif before is not None:
+                events.append(("sensing.camera_back", {"action": "fused obstacles again"}))
+        if not health.radar_ok:
+            return Verdict(f"radar {health.radar}", policy.radar_lost == "hold_for_operator",
+                           tuple(events))
+        if not health.camera_ok and policy.camera_lost != "radar_only":
+            return Verdict("camera silent", policy.camera_lost == "hold_for_operator",
+                           tuple(events))
+        return Verdict(None, False, tuple(events))
 
 
 class Sensing:
@@ -209,8 +270,9 @@ class Perception:
         self._last_seen: dict[int, float] = {}  # run index → newest detection (frame time)
         self._t0 = time.monotonic()
         self._health: Health | None = None
-        self._time_scale = time_scale
-        self._radar_bad_since: float | None = None
+        self._judge_health = SensorJudge(config.sensing,
+                                         radar_only_width_m=config.tracker.radar_only_width_m,
+                                         time_scale=time_scale)
         self._starts: dict[int, float] = {}  # manoeuvre number → when it started
         self._latencies: list[dict[str, Any]] = []
         self._pending: dict[str, Any] | None = None
@@ -346,38 +408,10 @@ class Perception:
             await asyncio.sleep(HEALTH_PERIOD_S)
 
     def _judge(self, health: Health, now: float) -> None:
-        if not health.radar_ok:
-            # Stale but not yet lost (sensing.radar_lost_after_s): judged as still there.
-            since = self._radar_bad_since = self._radar_bad_since or now
-            grace = self._cfg.sensing.radar_lost_after_s / self._time_scale
-            if health.radar == "stale" and now - since < grace:
-                health = Health("ok", health.camera)
-        else:
-            self._radar_bad_since = None
-        before = self._health
-        self._health = health
-        policy = self._cfg.sensing
-        if before is None or before.radar_ok != health.radar_ok:
-            if not health.radar_ok:
-                self._sensor_event("sensing.radar_lost", radar=health.radar,
-                                   action=policy.radar_lost)
-            elif before is not None:
-                self._sensor_event("sensing.radar_back", action="resume after "
-                                   f"{policy.resume_after_s:g} s")
-        if before is None or before.camera_ok != health.camera_ok:
-            if not health.camera_ok:
-                self._sensor_event("sensing.camera_lost", action=policy.camera_lost,
-                                   radar_only_width_m=self._cfg.tracker.radar_only_width_m)
-            elif before is not None:
-                self._sensor_event("sensing.camera_back", action="fused obstacles again")
-        if not health.radar_ok:
-            self._run.set_blind(f"radar {health.radar}",
-                                for_operator=policy.radar_lost == "hold_for_operator")
-        elif not health.camera_ok and policy.camera_lost != "radar_only":
-            self._run.set_blind("camera silent",
-                                for_operator=policy.camera_lost == "hold_for_operator")
-        else:
-            self._run.set_blind(None)
+        verdict = self._judge_health.judge(health, now)
+        for event, fields in verdict.events:
+            self._sensor_event(event, **fields)
+        self._run.set_blind(verdict.blind, for_operator=verdict.for_operator)
 
     def _sensor_event(self, event: str, **fields: Any) -> None:
         log.warning(event, run_state=self._run.state.value, **fields)
@@ -445,5 +479,16 @@ async def fly_field(vehicle_cfg: VehicleConfig, field_cfg: FieldConfig, url: str
             return await run.run()
 
 
-__all__ = ["DELIVERING_TIMEOUT_S", "HEALTH_PERIOD_S", "Health", "Perception", "RunState",
-           "Sensing", "SensorsSilentError", "fly_field", "radar_fov"]
+__all__ = [
+    "DELIVERING_TIMEOUT_S",
+    "HEALTH_PERIOD_S",
+    "Health",
+    "Perception",
+    "RunState",
+    "Sensing",
+    "SensorJudge",
+    "SensorsSilentError",
+    "Verdict",
+    "fly_field",
+    "radar_fov",
+]
