@@ -45,9 +45,12 @@ def sim_for(speed_mps: float, seed: int = 3) -> SimVehicle:
 
 
 def check_completed(res: StripResult) -> None:
+    """Done; the detour on row 0 flown; any other is row 1's, which passes 4 m from the
+    obstacles: inside the 2.5 m safety radius (+ allowance) plus their half width."""
     assert res.state == "done", res.reason
-    assert len(res.detours) == 1, res.detours
-    assert res.detours[0]["outcome"] == "flown"
+    assert res.detours, res.detours
+    assert [d["row"] for d in res.detours] in ([0], [0, 1]), res.detours
+    assert all(d["outcome"] == "flown" for d in res.detours), res.detours
 
 
 @pytest.fixture
@@ -102,8 +105,8 @@ async def test_scenario_c_brake_first() -> None:
 @pytest.mark.timeout(120)
 async def test_stopped_inside_the_inflation_finds_the_way_out() -> None:
     """The pole is reported only when the vehicle's stop would end about 1.5 m from its
-    surface (inside the 2.1 m planning inflation and the 1.6 m safety radius): no hold — the
-    way out, then the detour; the run completes and the rotors never reach the pole."""
+    surface (inside the planning inflation and the safety radius): no hold — the way out, then
+    the detour; the run completes and the rotors never reach the pole."""
     cfg = vehicle()
     with sim_for(2.0) as sim:
         res = await fly_strip(sim.url, cfg, speed_mps=2.0, time_scale=SPEED_FACTOR,

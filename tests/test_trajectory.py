@@ -44,6 +44,23 @@ class TestPathTracker:
         assert t.speed_at(8.0) == pytest.approx(math.sqrt(0.75**2 + 4.0))
         assert t.speed_at(15.0) == pytest.approx(1.0)
 
+    def test_corner_overshoot_limits_the_corner_speed(self) -> None:
+        """With ``corner_overshoot_m`` a turn of θ is taken at no more than
+        overshoot / (response · sin θ): 0.25 / (0.6 · sin 60°) = 0.48 m/s at a 60° corner and
+        2.4 m/s at a 10° one (cruise · cos θ alone would be 2.95 m/s)."""
+        sharp = [(0.0, 0.0), (0.0, 10.0), (10 * math.sin(math.radians(60)),
+                                            10.0 + 10 * math.cos(math.radians(60)))]
+        gentle = [(0.0, 0.0), (0.0, 10.0), (10 * math.sin(math.radians(10)),
+                                             10.0 + 10 * math.cos(math.radians(10)))]
+        for pts, expected in ((sharp, 0.25 / (0.6 * math.sin(math.radians(60)))),
+                              (gentle, 0.25 / (0.6 * math.sin(math.radians(10))))):
+            t = PathTracker(pts, cruise_mps=3.0, accel_mps2=1.5, start_speed_mps=3.0,
+                            end_speed_mps=3.0, corner_overshoot_m=0.25, response_s=0.6)
+            assert t.speed_at(10.0) == pytest.approx(expected)
+            plain = PathTracker(pts, cruise_mps=3.0, accel_mps2=1.5, start_speed_mps=3.0,
+                                end_speed_mps=3.0)
+            assert t.speed_at(10.0) <= plain.speed_at(10.0) + 1e-12
+
     def test_progress_never_runs_back(self) -> None:
         """Progress is monotonic, and a doubled-back path does not let it jump ahead."""
         hairpin = [(0.0, 0.0), (0.0, 10.0), (1.0, 10.0), (1.0, 0.0)]

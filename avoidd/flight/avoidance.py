@@ -98,6 +98,11 @@ CARROT_LEAD_M = 0.3
 #: The detour is flown with this fraction of ``airframe.max_accel_mps2`` when speeding up or
 #: slowing for a corner: PX4's own limits are higher, and a gentle profile is tracked closer.
 DETOUR_ACCEL_FRACTION = 0.75
+#: Corner speeds of the detour (trajectory.PathTracker): at most this overshoot to the outside
+#: of a turning point, metres (our choice: within the tracking allowance), for a vehicle that
+#: answers a new direction RESPONSE_S late (fitted to the closed-loop overshoots at 3 m/s).
+CORNER_OVERSHOOT_M = 0.25
+RESPONSE_S = 0.6
 #: The path is extended this far along the row past the rejoin point (so the feed-forward at
 #: the handover points down the row), metres.
 REJOIN_RUNOUT_M = 5.0
@@ -404,7 +409,8 @@ class AvoidanceExecutor:
         tracker = PathTracker(pts, cruise_mps=cruise_mps,
                               accel_mps2=DETOUR_ACCEL_FRACTION * self._cfg.airframe.max_accel_mps2,
                               start_speed_mps=start_speed, end_speed_mps=cruise_mps,
-                              lead_m=CARROT_LEAD_M)
+                              lead_m=CARROT_LEAD_M, corner_overshoot_m=CORNER_OVERSHOOT_M,
+                              response_s=RESPONSE_S)
         first = tracker.command((s.position_ned.north_m, s.position_ned.east_m))
         yaw0 = _heading_deg(first.velocity) if start_speed > STOPPED_MPS else _path_yaw(pts)
         async with self._v.offboard(PositionNed(*first.position, down), yaw_deg=yaw0,

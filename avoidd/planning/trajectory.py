@@ -20,7 +20,11 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   is never required — PX4 in offboard position hold sits 0.5–0.8 m from its setpoint (SIH
   traces), and a tracker that waited for 0.5 m might never advance.
 * **Speed profile.** Cruise speed, limited at each interior turning point to
-  ``cruise · max(min_corner_fraction, cos θ)`` for a turn of θ, approached and left with
+  ``cruise · max(min_corner_fraction, cos θ)`` for a turn of θ — and, with
+  ``corner_overshoot_m``, to ``corner_overshoot_m / (response_s · sin θ)``: a vehicle that
+  answers a new direction ``response_s`` late runs on about ``v · response_s · sin θ`` to the
+  outside of the corner (at 3 m/s the fitted PX4 simulator overshot a 20° corner by 0.66 m, and
+  cut a 57° slalom crossing to within 2.3 m of a tree planned at 3.25 m) — approached and left with
   ``accel_mps2``; starting from ``start_speed_mps`` (the vehicle's speed now: 0 after a brake,
   the row speed when avoiding from motion). ``end_speed_mps`` is the speed at the path's end
   (the row speed when the mission resumes there, so the vehicle need not stop).
@@ -63,7 +67,8 @@ class PathTracker:
     def __init__(self, points: Sequence[NE], *, cruise_mps: float, accel_mps2: float,
                  start_speed_mps: float = 0.0, end_speed_mps: float = 0.0,
                  lead_m: float = 0.3, done_m: float = 0.5,
-                 min_corner_fraction: float = 0.25) -> None:
+                 min_corner_fraction: float = 0.25, corner_overshoot_m: float | None = None,
+                 response_s: float = 0.6) -> None:
         pts = [points[0]]
         for p in points[1:]:
             if math.dist(p, pts[-1]) > 1e-6:
@@ -86,7 +91,11 @@ class PathTracker:
         self._corner_speed = [min(cruise_mps, max(0.0, start_speed_mps))]
         for a, b, c in zip(pts, pts[1:], pts[2:], strict=False):
             cos_turn = _cos_turn(a, b, c)
-            self._corner_speed.append(cruise_mps * max(min_corner_fraction, cos_turn))
+            v = cruise_mps * max(min_corner_fraction, cos_turn)
+            sin_turn = math.sqrt(max(0.0, 1.0 - min(1.0, cos_turn) ** 2))
+            if corner_overshoot_m is not None and sin_turn > 1e-9:
+                v = min(v, corner_overshoot_m / (response_s * sin_turn))
+            self._corner_speed.append(v)
         self._corner_speed.append(min(cruise_mps, max(0.0, end_speed_mps)))
         self._progress = 0.0
 
