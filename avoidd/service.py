@@ -28,8 +28,10 @@ or all of it in one call, :func:`fly_field`.
     :class:`~avoidd.perception.tracker.Tracker`, placed with the pose at the frame's time;
     ``Confirmed`` → ``SprayRun.report_obstacle``, ``Updated`` → ``SprayRun.update_obstacle``;
   - *health* ("blind is not clear", the vehicle file's ``[sensing]``): every
-    :data:`HEALTH_PERIOD_S` the radar (stale or port lost) and the camera (silent for
-    ``sensing.camera_timeout_s``) are judged, each transition is a structured log event
+    :data:`HEALTH_PERIOD_S` the radar (its port gone, or stale for
+    ``sensing.radar_lost_after_s`` beyond ``radar.stale_after_s``) and the camera (silent for
+    ``sensing.camera_timeout_s``) are judged by :class:`SensorJudge` (pure); each transition
+    is a structured log event
     (``sensing.radar_lost`` / ``sensing.radar_back`` / ``sensing.camera_lost`` /
     ``sensing.camera_back``, with the action taken), and the verdict goes to
     ``SprayRun.set_blind``: a lost radar always blinds the run (``radar_lost`` says whether it
@@ -37,6 +39,10 @@ or all of it in one call, :func:`fly_field`.
     ``"hold_for_operator"``; under ``"radar_only"`` the fusion loop ranges obstacles with the
     radar alone and the tracker gives them ``tracker.radar_only_width_m``.
 
+* **Every radar target in view is tracked**: the fusion loop's nearest target inside the
+  extraction distance gets its contour, the others go to the tracker radar-only
+  (:mod:`avoidd.perception.loop`, "Every target in reach"); ground returns are rejected by
+  the tracker, and detections are ignored while PX4 reports the vehicle on the ground.
 * **How far ahead the fusion works.** Contours are extracted only for radar targets within
   ``SprayRun.planning_horizon(v) + v · sensing.lead_s`` (v the route's fastest leg), at most
   the radar's range: far enough that a track is confirmed before the run must act on it,
@@ -269,11 +275,9 @@ class Perception:
         self._index: dict[int, int] = {}  # track id → the run's obstacle index
         self._last_seen: dict[int, float] = {}  # run index → newest detection (frame time)
         self._t0 = time.monotonic()
-        self._health: Health | None = None
         self._judge_health = SensorJudge(config.sensing,
                                          radar_only_width_m=config.tracker.radar_only_width_m,
                                          time_scale=time_scale)
-        self._starts: dict[int, float] = {}  # manoeuvre number → when it started
         self._latencies: list[dict[str, Any]] = []
         self._pending: dict[str, Any] | None = None
         self._seen_t: float | None = None
