@@ -100,9 +100,11 @@ CARROT_LEAD_M = 0.3
 DETOUR_ACCEL_FRACTION = 0.75
 #: Corner speeds of the detour (trajectory.PathTracker): at most this overshoot to the outside
 #: of a turning point, metres (our choice: within the tracking allowance), for a vehicle that
-#: answers a new direction RESPONSE_S late (fitted to the closed-loop overshoots at 3 m/s).
+#: answers a new direction RESPONSE_S late: 1 s, because with 0.6 s (the fitted simulator's
+#: response) the real PX4 SITL cut a slalom crossing at 3 m/s to 2.40 m of a tree planned at
+#: 3.25 m, inside the 2.5 m safety radius; with 1 s it stays outside.
 CORNER_OVERSHOOT_M = 0.25
-RESPONSE_S = 0.6
+RESPONSE_S = 1.0
 #: The path is extended this far along the row past the rejoin point (so the feed-forward at
 #: the handover points down the row), metres.
 REJOIN_RUNOUT_M = 5.0
