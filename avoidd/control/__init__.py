@@ -1,0 +1,1 @@
+"""The operator's control surface of ``avoidd serve``: socket, protocol, client."""
