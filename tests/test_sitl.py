@@ -190,6 +190,24 @@ class TestFlight:
         assert not ap.armed
         assert ap.t - landed_at == pytest.approx(2.0, abs=0.1)
 
+    @pytest.mark.parametrize("seed", [0, 1, 2, 3])
+    def test_takeoff_to_1_m_leaves_the_ground(self, seed: int) -> None:
+        """FPC 1 (1 m): PX4 accepts a takeoff within half its altitude when that is below
+        NAV_MC_ALT_RAD, and never while landed (MissionBlock::is_mission_item_reached); the
+        estimator's 0.2–0.8 m error on the ground must not end the takeoff there."""
+        ap = _ready_autopilot(seed=seed)
+        ap.params["MIS_TAKEOFF_ALT"] = 1.0
+        assert _cmd(ap, 400, 1) == ACCEPTED
+        assert _cmd(ap, 22) == ACCEPTED
+        events: list[str] = []
+        for _ in range(round(15.0 / STEP)):
+            ap.step(STEP)
+            if ap.nav_state is NavState.AUTO_LOITER and not events:
+                events.append(f"loiter at {-ap.body.pos[2]:.2f} m, landed={ap.landed}")
+        assert events and "landed=False" in events[0]
+        assert ap.armed and not ap.landed
+        assert -ap.body.pos[2] == pytest.approx(1.0, abs=0.3)
+
     def test_hold_wobbles_about_half_a_metre(self) -> None:
         """Turbulence makes hold wander like PX4 SIH: tenths of a metre, not centimetres."""
         for seed in (1, 2):

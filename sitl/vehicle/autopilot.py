@@ -536,7 +536,7 @@ class Autopilot:
             alt = self._takeoff_alt
             home_d = self.home["d"] if self.home else 0.0
             self._target = (pos[0], pos[1], home_d - alt)
-            if not self.landed and pos[2] <= self._target[2] + NAV_MC_ALT_RAD_M:
+            if self._takeoff_reached(pos[2]):
                 self._takeoff_done()
         elif nav is NavState.AUTO_LAND:
             self._target = (pos[0], pos[1], pos[2])
@@ -549,6 +549,18 @@ class Autopilot:
             self._hold_until = None
             self._mission_started = True
             self.notices.append(Notice("mission_current", seq=self.mission_current))
+
+    def _takeoff_reached(self, down: float) -> bool:
+        """PX4 ``MissionBlock::is_mission_item_reached`` for a multicopter takeoff: never while
+        the land detector says landed, and within NAV_MC_ALT_RAD of the altitude, or half the
+        takeoff altitude when that is smaller (a 1 m takeoff is reached at 0.5 m, not on the
+        ground: estimator noise there had put it in Loiter on the ground and auto-disarmed)."""
+        if self.landed:
+            return False
+        home_d = self.home["d"] if self.home else 0.0
+        alt = home_d - self._target[2]
+        radius = alt / 2 if 0 < alt < NAV_MC_ALT_RAD_M else NAV_MC_ALT_RAD_M
+        return down <= self._target[2] + radius
 
     def _takeoff_done(self) -> None:
         # PX4's takeoff leaves a reposition to the takeoff point, which Loiter takes over.
@@ -772,7 +784,7 @@ class Autopilot:
             return self._offboard_sp(self.setpoint), self.setpoint.yaw
         if nav is NavState.AUTO_TAKEOFF:
             sp = self._auto(self._target, self._target, self._target, takeoff=True)
-            if self.est_pos[2] <= self._target[2] + NAV_MC_ALT_RAD_M:
+            if self._takeoff_reached(self.est_pos[2]):
                 self._takeoff_done()
             return sp, self._yaw_hold
         if nav is NavState.AUTO_LAND:
