@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from avoidd.errors import NoPathError
 from avoidd.planning import Circle, Row, inflation_m
-from avoidd.planning.detour import plan_detour, warning_distance_m
+from avoidd.planning.detour import detour_conflict, plan_detour, warning_distance_m
+from avoidd.planning.trajectory import remainder
 
 INFLATE = inflation_m(1.2, 1.0)  # the paper's 1.2 m wheelbase, 1 m margin: 1.6 m
 EAST_ROW = Row(index=0, line=0, start_ned=(0.0, 0.0), end_ned=(0.0, 100.0))  # flown west→east
@@ -175,3 +176,55 @@ class TestWayOut:
         """No ``reach_m``: a start inside the inflation is refused outright."""
         with pytest.raises(NoPathError, match="inside an obstacle's safety radius"):
             detour((0.0, 21.3), EAST_ROW, [Circle(0.0, 23.0, 0.15)], inflation_m=2.1)
+
+
+class TestDetourConflict:
+    """detour_conflict: does a detour being flown still hold against what is known now?"""
+
+    def _pole_detour(self):  # type: ignore[no-untyped-def]
+        pole = Circle(0.0, 24.0, 0.1)
+        return pole, detour((0.0, 14.0), EAST_ROW, [pole], rejoin_angle_deg=20.0)
+
+    def _conflict(self, d, obstacles: list[Circle], clear_past_m: float = 8.0):  # type: ignore[no-untyped-def]
+        return detour_conflict(d.waypoints_ne, EAST_ROW, obstacles,
+                               rejoin_along_m=d.rejoin_along_m, inflation_m=INFLATE,
+                               clear_past_m=clear_past_m, resolution_m=0.25)
+
+    def test_the_plan_holds_against_its_own_obstacle(self) -> None:
+        pole, d = self._pole_detour()
+        assert self._conflict(d, [pole]) is None
+
+    def test_a_second_obstacle_just_past_the_rejoin_point(self) -> None:
+        """Scenario C: the tree, confirmed once in radar reach, 3 m past where the detour
+        round the pole rejoins: rejoining would meet it inside the braking distance."""
+        pole, d = self._pole_detour()
+        tree = Circle(0.0, d.rejoin_along_m + 3.0 + 1.25, 1.25)
+        kind, index, metres = self._conflict(d, [pole, tree])
+        assert (kind, index) == ("past_rejoin", 1)
+        assert metres == pytest.approx(3.0, abs=1e-9)
+        # Far enough past the rejoin point (more than the room asked for): no conflict.
+        far = Circle(0.0, d.rejoin_along_m + 9.0 + 1.25, 1.25)
+        assert self._conflict(d, [pole, far]) is None
+        # Off the row's corridor: none either, however close.
+        aside = Circle(INFLATE + 1.25 + 0.5, d.rejoin_along_m + 3.0, 1.25)
+        assert self._conflict(d, [pole, aside]) is None
+
+    def test_an_obstacle_on_the_path_or_a_wider_one(self) -> None:
+        pole, d = self._pole_detour()
+        # The turning point farthest from the row: an obstacle there is on the path.
+        apex = max(d.waypoints_ne, key=lambda p: abs(p[0]))
+        kind, index, metres = self._conflict(d, [pole, Circle(apex[0], apex[1], 0.2)])
+        assert (kind, index) == ("path", 1) and metres == 0.0
+        # The pole turns out 2 m wide (the plan assumed 0.2 m): the path is now too close.
+        kind, index, metres = self._conflict(d, [Circle(0.0, 24.0, 1.0)])
+        assert (kind, index) == ("path", 0) and metres < INFLATE
+
+    def test_only_the_rest_of_the_path_counts(self) -> None:
+        """An obstacle beside a part already flown is behind the vehicle."""
+        pole, d = self._pole_detour()
+        first = d.waypoints_ne[0]
+        behind = Circle(first[0] + 0.5, first[1], 0.2)
+        rest = remainder(list(d.waypoints_ne), 4.0)
+        assert detour_conflict(rest, EAST_ROW, [pole, behind], rejoin_along_m=d.rejoin_along_m,
+                               inflation_m=INFLATE, clear_past_m=8.0, resolution_m=0.25) is None
+        assert self._conflict(d, [pole, behind]) is not None

@@ -21,6 +21,7 @@ from structlog.testing import capture_logs
 
 from avoidd.config import FieldConfig, GeoPoint, VehicleConfig, load_vehicle
 from avoidd.flight import Vehicle, build_mission
+from avoidd.flight.avoidance import REJOIN_ANGLE_DEG, planning_inflation_m
 from avoidd.flight.metrics import write_json_atomic
 from avoidd.flight.spray_run import (
     PUMP_OFF,
@@ -36,7 +37,9 @@ from avoidd.flight.spray_run import (
     rows_completed,
 )
 from avoidd.planning.coverage import Route
+from avoidd.planning.detour import plan_detour
 from avoidd.planning.geo import LocalFrame
+from avoidd.planning.raster import Circle
 from sitl.vehicle.harness import SimVehicle
 from tests.conftest import field_toml, world_sim
 
@@ -263,6 +266,56 @@ class TestSprayRun:
             assert doc["detours"][0]["planned_min_clearance_m"] >= safety
             assert doc["obstacles"][0]["min_distance_m"] == pytest.approx(
                 truth["obstacles"][0]["min_distance_m"], abs=0.3)
+
+    @pytest.mark.parametrize("speed_mps", [2.0, 3.0])
+    async def test_obstacle_confirmed_mid_detour_is_replanned(self, tmp_path: Path,
+                                                              speed_mps: float) -> None:
+        """Scenario C's failure in the closed loop: the detour round the pole is flying when
+        a tree is reported 3 m past its rejoin point (the tracker confirms it only once the
+        radar reaches it). The detour is replanned round both, in flight, without a stop;
+        the simulator's truth keeps the safety radius from both; the run completes."""
+        cfg = vehicle_cfg()
+        field = small_field(length_m=70.0).model_copy(update={"speed_mps": speed_mps})
+        route = route_of(field, cfg)
+        pole = (*row_point(route, 0, 24.0), 0.3)
+        # Where the detour round the pole alone rejoins (the same planner, the same grid):
+        # the tree goes 3 m past it, known to the simulator's truth from the start and to the
+        # run only once the detour is under way.
+        executor_inflation = planning_inflation_m(cfg)
+        alone = plan_detour(row_point(route, 0, 10.0), route.rows[0], [Circle(*pole[:2], 0.15)],
+                            resolution_m=cfg.avoidance.grid_resolution_m,
+                            extent_m=cfg.avoidance.grid_extent_m, inflation_m=executor_inflation,
+                            rejoin_angle_deg=REJOIN_ANGLE_DEG)
+        tree = (*row_point(route, 0, alone.rejoin_along_m + 3.0 + 1.25), 2.5)
+        sim = SimVehicle(speed_factor=5.0, seed=5, home=HOME,
+                         extra_args=[f"--obstacle={pole[0]},{pole[1]},{pole[2] / 2}",
+                                     f"--obstacle={tree[0]},{tree[1]},{tree[2] / 2}"])
+        with sim:
+            async with Vehicle.connect(sim.url, timeout=20.0) as v:
+                avoiding = asyncio.Event()
+                run = SprayRun(v, route, cfg, field_cfg=field, time_scale=sim.speed_factor,
+                               on_avoid_start=lambda _obstacles, _start: avoiding.set())
+                await run.report_obstacle(*pole)
+                with capture_logs() as logs:
+                    task = asyncio.create_task(run.run())
+                    await avoiding.wait()
+                    await asyncio.sleep(0.3)  # flying the detour (1.5 s of vehicle time)
+                    await run.report_obstacle(*tree)
+                    result = await task
+            truth = await sim.wait_for_async(lambda s: not s["armed"], 5.0, "disarmed")
+        assert result.state is RunState.DONE, result.reason
+        assert result.rows_completed == [0, 1]
+        first = result.detours[0]
+        assert first.start == "motion"
+        assert [r["outcome"] for r in first.replans][-1] == "replanned"
+        assert len(first.obstacles) == 2
+        # One detour on row 0, past both: no brake-first manoeuvre followed at the rejoin.
+        assert [d.row_index for d in result.detours].count(0) == 1
+        assert all(d.start == "motion" for d in result.detours)
+        safety = run.metrics.safety_radius_m
+        assert [o["min_distance_m"] >= safety for o in truth["obstacles"]] == [True, True], \
+            truth["obstacles"]
+        assert any(e["event"] == "avoid.replanned" for e in logs)
 
     async def test_no_path_holds_and_reports(self, sim: SimVehicle) -> None:
         """An obstacle across the whole field: no detour exists → Hold in the air, reported."""

@@ -74,15 +74,15 @@ from avoidd.errors import FlightError, NoPathError
 from avoidd.flight.state import FlightMode, PositionNed, VehicleState, VelocityNed
 from avoidd.flight.vehicle import OffboardSession, Vehicle
 from avoidd.planning.coverage import Route, Row
-from avoidd.planning.detour import Detour, plan_detour
+from avoidd.planning.detour import Detour, detour_conflict, plan_detour
 from avoidd.planning.geo import LocalFrame
 from avoidd.planning.raster import Circle, clearance_m, inflation_m
-from avoidd.planning.trajectory import PathTracker, extend
+from avoidd.planning.trajectory import PathTracker, extend, remainder
 
 log = structlog.get_logger()
 
 NE = tuple[float, float]
-Outcome = Literal["flown", "no_path", "deferred", "watchdog", "failed"]
+Outcome = Literal["flown", "no_path", "deferred", "watchdog", "failed", "braking"]
 Start = Literal["motion", "stop"]
 
 #: Below this ground speed the vehicle counts as stopped after the pause (m/s).
@@ -114,6 +114,10 @@ REJOIN_TOLERANCE_M = 0.5
 #: the detour is abandoned (Hold).
 STALL_PROGRESS_M = 0.2
 STALL_TIMEOUT_S = 20.0
+
+#: An unresolved conflict mid-detour (no new path yet) is planned again this much further
+#: along the path, metres.
+DEFER_STEP_M = 1.0
 
 #: Added to the obstacle inflation when planning, metres. The planned path keeps the safety
 #: radius (half the wheelbase + ``safety_margin_m``) from every obstacle, and its turning points
@@ -188,6 +192,10 @@ class DetourRecord:
     trigger: dict[str, float] = field(default_factory=dict)
     #: Clearance to the nearest obstacle surface where the vehicle stopped (brake first only).
     stopped_clearance_m: float = math.nan
+    #: Each replan mid-detour (AvoidanceExecutor._produce): why, where, what came of it.
+    replans: list[dict[str, object]] = field(default_factory=list)
+    #: The plans flown before the last replan (``planned_ne`` is the last).
+    earlier_plans: list[list[NE]] = field(default_factory=list)
 
     @property
     def flown_length_m(self) -> float:
@@ -196,9 +204,11 @@ class DetourRecord:
     @property
     def max_offset_m(self) -> float:
         """Largest distance from a flown sample to the planned polyline (nan without both)."""
-        if len(self.planned_ne) < 2 or not self.flown_ne:
+        plans = [p for p in (*self.earlier_plans, self.planned_ne) if len(p) >= 2]
+        if not plans or not self.flown_ne:
             return math.nan
-        return max(_distance_to_polyline(p, self.planned_ne) for p in self.flown_ne)
+        return max(min(_distance_to_polyline(p, plan) for plan in plans)
+                   for p in self.flown_ne)
 
     def as_dict(self) -> dict[str, object]:
         return {
@@ -214,6 +224,7 @@ class DetourRecord:
             "rejoin_ne": None if self.rejoin_ne is None else list(self.rejoin_ne),
             "trigger": self.trigger,
             "stopped_clearance_m": _num(self.stopped_clearance_m),
+            "replans": self.replans,
         }
 
 
@@ -277,7 +288,9 @@ class AvoidanceExecutor:
                       rejoin: RejoinHook, from_motion: bool = False,
                       brake_if_no_path: bool = True, lead_s: float = 0.0,
                       time_scale: float = 1.0,
-                      on_start: Callable[[Start], None] | None = None) -> DetourRecord:
+                      on_start: Callable[[Start], None] | None = None,
+                      clear_past_rejoin_m: float = 0.0,
+                      brake_past_rejoin_m: float = 0.0) -> DetourRecord:
         """Plan and fly the detour on ``row_index``; returns what happened.
 
         ``from_motion``: plan from where the vehicle will be ``lead_s`` seconds of flight from
@@ -295,9 +308,19 @@ class AvoidanceExecutor:
         has resumed the mission; on any other outcome the vehicle is in Hold (where it stopped,
         or where the watchdog stopped it). FlightError from a command propagates (the caller
         holds and reports).
+
+        ``obstacles`` is read again while the detour is flown (the caller's live list: the
+        tracker confirms and refines obstacles mid-detour); see "Replanning" in
+        :meth:`_produce`. ``clear_past_rejoin_m``: the room wanted between the rejoin point
+        and the next obstacle on the row (the planning horizon at cruise speed);
+        ``brake_past_rejoin_m``: less room than this (the braking point) and no new plan →
+        brake now rather than rejoin into it.
         """
         t0 = time.monotonic()
         row = self._route.rows[row_index]
+        fly = _FlyArgs(row, obstacles, cruise_mps, rejoin, time_scale, lead_s,
+                       clear_past_rejoin_m, brake_past_rejoin_m)
+        record: DetourRecord | None = None
         if from_motion:
             state = self._v.state
             here = self._frames.vehicle_route_ne(state)
@@ -308,7 +331,8 @@ class AvoidanceExecutor:
                                   [(c.x, c.y, 2 * c.radius_m) for c in obstacles], start="motion")
             t_plan = time.monotonic()
             try:
-                detour = await asyncio.to_thread(self._plan, ahead, row, obstacles, escape=False)
+                detour = await asyncio.to_thread(self._plan, ahead, row, list(obstacles),
+                                                 escape=False)
             except NoPathError as err:
                 if not brake_if_no_path:
                     record.outcome, record.reason = "deferred", str(err)
@@ -318,6 +342,7 @@ class AvoidanceExecutor:
                     return record
                 log.warning("avoid.no_path_from_motion", row=row_index, reason=str(err),
                             action="braking; planning again from the stop")
+                record = None
             else:
                 record.plan_time_s = time.monotonic() - t_plan
                 # The path begins where the vehicle is: the straight run along its velocity to
@@ -326,37 +351,33 @@ class AvoidanceExecutor:
                 if on_start is not None:
                     on_start("motion")
                 self._note_plan(record, detour, row_index)
-                await self._fly(detour, record, row, cruise_mps=cruise_mps,
-                                start_speed=math.hypot(vn, ve), rejoin=rejoin,
-                                time_scale=time_scale)
-                record.duration_s = time.monotonic() - t0
-                return record
-        if on_start is not None:
-            on_start("stop")
-        await self._v.pause_mission()
-        await self._v.set_actuator(self._pump_actuator, self._pump_off)
-        try:
-            state = await self._v.wait_for(
-                lambda s: s.velocity_ned is not None
-                and s.velocity_ned.ground_speed_mps < STOPPED_MPS
-                and s.flight_mode is FlightMode.HOLD, timeout=BRAKE_TIMEOUT_S, what="braked")
-        except FlightError as err:
-            if err.result_name != "TIMEOUT":
-                raise
-            state = self._v.state
-            log.warning("avoid.brake_slow", timeout_s=BRAKE_TIMEOUT_S)
+                await self._fly(detour, record, fly, start_speed=math.hypot(vn, ve))
+                if record.outcome != "braking":
+                    record.duration_s = time.monotonic() - t0
+                    return record
+                # A replan found no path while the one flown ran into an obstacle confirmed
+                # mid-detour: offboard is stopped (PX4 Hold brakes); plan again from the stop.
+        if record is None:
+            if on_start is not None:
+                on_start("stop")
+            await self._v.pause_mission()
+            await self._v.set_actuator(self._pump_actuator, self._pump_off)
+        state = await self._wait_braked()
         here = self._frames.vehicle_route_ne(state)
         assert here is not None
-        record = DetourRecord(row_index, here, [(c.x, c.y, 2 * c.radius_m) for c in obstacles],
-                              start="stop")
-        clearance = float(clearance_m(obstacles, here[0], here[1])) if obstacles else math.inf
+        if record is None:
+            record = DetourRecord(row_index, here,
+                                  [(c.x, c.y, 2 * c.radius_m) for c in obstacles], start="stop")
+        known = list(obstacles)
+        record.obstacles = [(c.x, c.y, 2 * c.radius_m) for c in known]
+        clearance = float(clearance_m(known, here[0], here[1])) if known else math.inf
         record.stopped_clearance_m = clearance
         log.info("avoid.braked", row=row_index, at_ne=_r(here),
                  speed_mps=round(_speed(state), 2), clearance_m=round(clearance, 2),
                  planning_inflation_m=self.inflation_m)
         t_plan = time.monotonic()
         try:
-            detour = await asyncio.to_thread(self._plan, here, row, obstacles, escape=True)
+            detour = await asyncio.to_thread(self._plan, here, row, known, escape=True)
         except NoPathError as err:
             record.outcome, record.reason = "no_path", str(err)
             record.plan_time_s = time.monotonic() - t_plan
@@ -370,10 +391,25 @@ class AvoidanceExecutor:
             log.warning("avoid.way_out", row=row_index, clearance_m=round(clearance, 2),
                         safety_radius_m=self.safety_radius_m, to_ne=_r(detour.escape_ne),
                         reason="stopped inside the planning inflation; leaving it first")
-        await self._fly(detour, record, row, cruise_mps=cruise_mps, start_speed=_speed(state),
-                        rejoin=rejoin, time_scale=time_scale)
+        await self._fly(detour, record, fly, start_speed=_speed(state))
+        if record.outcome == "braking":
+            # Braked a second time (a replan from motion failed again): hand over.
+            record.outcome = "no_path"
         record.duration_s = time.monotonic() - t0
         return record
+
+    async def _wait_braked(self) -> VehicleState:
+        """The vehicle state once it has stopped in Hold (or after BRAKE_TIMEOUT_S)."""
+        try:
+            return await self._v.wait_for(
+                lambda s: s.velocity_ned is not None
+                and s.velocity_ned.ground_speed_mps < STOPPED_MPS
+                and s.flight_mode is FlightMode.HOLD, timeout=BRAKE_TIMEOUT_S, what="braked")
+        except FlightError as err:
+            if err.result_name != "TIMEOUT":
+                raise
+            log.warning("avoid.brake_slow", timeout_s=BRAKE_TIMEOUT_S)
+            return self._v.state
 
     def _plan(self, start: NE, row: Row, obstacles: Sequence[Circle], *,
               escape: bool) -> Detour:
@@ -397,14 +433,10 @@ class AvoidanceExecutor:
                  plan_time_s=round(record.plan_time_s, 4),
                  rejoin_ne=_r(detour.rejoin_ne))
 
-    async def _fly(self, detour: Detour, record: DetourRecord, row: Row, *, cruise_mps: float,
-                   start_speed: float, rejoin: RejoinHook, time_scale: float) -> None:
-        av = self._cfg.avoidance
-        s = self._v.state
-        assert s.position_ned is not None
-        down = s.position_ned.down_m
-        # The path in PX4's frame, extended along the row past the rejoin point so that the
-        # carrot and the velocity feed-forward point down the row when the mission takes over.
+    def _path(self, detour: Detour, row: Row, *, cruise_mps: float,
+              start_speed: float) -> _Path:
+        """The detour in PX4's frame, extended along the row past the rejoin point so that the
+        carrot and the velocity feed-forward point down the row when the mission takes over."""
         pts = [self._frames.route_to_px4(*p) for p in detour.waypoints_ne]
         rejoin_s = sum(math.dist(a, b) for a, b in pairwise(pts))
         pts = extend(pts, row.direction, REJOIN_RUNOUT_M)
@@ -413,20 +445,29 @@ class AvoidanceExecutor:
                               start_speed_mps=start_speed, end_speed_mps=cruise_mps,
                               lead_m=CARROT_LEAD_M, corner_overshoot_m=CORNER_OVERSHOOT_M,
                               response_s=RESPONSE_S)
-        first = tracker.command((s.position_ned.north_m, s.position_ned.east_m))
-        yaw0 = _heading_deg(first.velocity) if start_speed > STOPPED_MPS else _path_yaw(pts)
+        return _Path(detour.waypoints_ne, tracker, rejoin_s, detour.rejoin_along_m)
+
+    async def _fly(self, detour: Detour, record: DetourRecord, fly: _FlyArgs, *,
+                   start_speed: float) -> None:
+        av = self._cfg.avoidance
+        s = self._v.state
+        assert s.position_ned is not None
+        down = s.position_ned.down_m
+        path = self._path(detour, fly.row, cruise_mps=fly.cruise_mps, start_speed=start_speed)
+        first = path.tracker.command((s.position_ned.north_m, s.position_ned.east_m))
+        yaw0 = (_heading_deg(first.velocity) if start_speed > STOPPED_MPS
+                else _path_yaw(path.tracker.points))
         async with self._v.offboard(PositionNed(*first.position, down), yaw_deg=yaw0,
                                     watchdog_s=av.setpoint_timeout_s,
                                     velocity=VelocityNed(*first.velocity, 0.0)) as session:
-            log.info("avoid.offboard_started", start=record.start, path_m=round(rejoin_s, 2),
-                     speed_mps=round(start_speed, 2), watchdog_s=av.setpoint_timeout_s)
+            log.info("avoid.offboard_started", start=record.start,
+                     path_m=round(path.rejoin_s, 2), speed_mps=round(start_speed, 2),
+                     watchdog_s=av.setpoint_timeout_s)
             # The pump after the first setpoint: from motion, every millisecond before the
             # vehicle turns counts; a few more centimetres sprayed do not.
             await self._v.set_actuator(self._pump_actuator, self._pump_off)
             producer = asyncio.create_task(
-                self._produce(session, tracker, down, yaw0, rejoin_s, record, rejoin,
-                              SETPOINT_PERIOD_S * time_scale),
-                name="avoid:setpoints")
+                self._produce(session, path, down, yaw0, record, fly), name="avoid:setpoints")
             try:
                 while not producer.done():
                     await asyncio.wait({producer}, timeout=SETPOINT_PERIOD_S / 2)
@@ -443,6 +484,11 @@ class AvoidanceExecutor:
                     producer.cancel()
                     await asyncio.wait({producer})
             exc = producer.exception()
+            if isinstance(exc, _MustBrake):
+                record.outcome, record.reason = "braking", str(exc)
+                log.warning("avoid.replan_brake", reason=str(exc),
+                            action="offboard stopped, PX4 holds; planning again from the stop")
+                return  # leaving the session stops offboard: PX4 Hold brakes
             if exc is not None:
                 if isinstance(exc, FlightError) and exc.result_name == "WATCHDOG_EXPIRED":
                     record.outcome, record.reason = "watchdog", str(exc)
@@ -452,52 +498,184 @@ class AvoidanceExecutor:
             record.outcome = "flown"
         log.info("avoid.rejoined", outcome=record.outcome, mode=self._v.state.flight_mode.value)
 
-    async def _produce(self, session: OffboardSession, tracker: PathTracker, down: float,
-                       yaw: float | None, rejoin_s: float, record: DetourRecord,
-                       rejoin: RejoinHook, predict_s: float) -> None:
+    async def _produce(self, session: OffboardSession, path: _Path, down: float,
+                       yaw: float | None, record: DetourRecord, fly: _FlyArgs) -> None:
         """Stream the tracker's setpoints until the rejoin point, then hand over to ``rejoin``.
 
         Progress is judged along the path (:class:`~avoidd.planning.trajectory.PathTracker`),
         never by coming within a radius of a turning point. No progress for
         :data:`STALL_TIMEOUT_S` (a wind it cannot beat, an estimator fault) → FlightError.
+
+        **Replanning.** Each time the obstacles change (the caller's list: one confirmed, one
+        refined) the rest of the path is checked (:func:`~avoidd.planning.detour.
+        detour_conflict`): within :attr:`safety_radius_m` + half the tracking allowance of an
+        obstacle surface, or an obstacle on the row less than ``clear_past_rejoin_m`` past the
+        rejoin point (a second obstacle just behind the first, confirmed only once the
+        vehicle came within radar reach of it: rejoining there would meet it inside its
+        braking distance). Then a new detour around every known obstacle is planned from
+        where the vehicle will be after the latency and the last planning time, in a worker
+        thread while the setpoints go on, and flown from where the vehicle is then, at its
+        speed. No new path yet (typically: the far side of an obstacle just confirmed at the
+        radar's reach lies beyond the planning grid) → the old path goes on and the plan is
+        tried again every :data:`DEFER_STEP_M` of progress; :class:`_MustBrake` ends the
+        offboard flight (PX4 Hold brakes, the caller plans from the stop) only when waiting
+        is not safe: the path itself passes inside the safety radius, or the rejoin point is
+        reached with the conflict open and a path conflict or less than
+        ``brake_past_rejoin_m`` (the braking point) of room past it. With more room the
+        mission resumes and its own trigger takes the next obstacle from motion.
         """
         best, best_t = -1.0, time.monotonic()
         index = 0
-        while True:
-            s = self._v.state
-            if s.position_ned is None:
-                raise FlightError("avoid.fly", "NO_POSITION", "no local position")
-            vn, ve = _velocity_ne(s)
-            # Where the vehicle will be when this setpoint takes effect (one period on).
-            here = (s.position_ned.north_m + vn * predict_s, s.position_ned.east_m + ve * predict_s)
-            cmd = tracker.command(here)
-            ne = self._frames.vehicle_route_ne(s)
-            if ne is not None:
-                record.flown_ne.append(_r(ne))
-            if cmd.progress_m >= rejoin_s - REJOIN_TOLERANCE_M:
-                log.info("avoid.rejoin_reached", progress_m=round(cmd.progress_m, 2),
-                         cross_track_m=round(cmd.cross_track_m, 2))
-                record.rejoin_ne = record.planned_ne[-1] if record.planned_ne else None
-                assert record.rejoin_ne is not None
-                session.release()
-                await rejoin(record.rejoin_ne)
-                return
-            heading = _heading_deg(cmd.velocity)
-            if heading is not None:
-                yaw = heading
-            target = PositionNed(*cmd.position, down)
-            if self._before_setpoint is not None:
-                await self._before_setpoint(index, target)
-            await session.set(target, yaw, velocity=VelocityNed(*cmd.velocity, 0.0))
-            index += 1
-            now = time.monotonic()
-            if cmd.progress_m > best + STALL_PROGRESS_M:
-                best, best_t = cmd.progress_m, now
-            elif now - best_t > STALL_TIMEOUT_S:
-                raise FlightError("avoid.fly", "TIMEOUT",
-                                  f"no progress along the detour for {STALL_TIMEOUT_S} s "
-                                  f"(at {cmd.progress_m:.1f} of {rejoin_s:.1f} m)")
-            await asyncio.sleep(SETPOINT_PERIOD_S)
+        predict_s = SETPOINT_PERIOD_S * fly.time_scale
+        seen = tuple(fly.obstacles)
+        pending: asyncio.Task[Detour] | None = None
+        conflict: tuple[str, int, float] | None = None
+        retry_at = math.inf  # progress (m) at which an unresolved conflict is planned again
+        try:
+            while True:
+                s = self._v.state
+                if s.position_ned is None:
+                    raise FlightError("avoid.fly", "NO_POSITION", "no local position")
+                vn, ve = _velocity_ne(s)
+                # Where the vehicle will be when this setpoint takes effect (one period on).
+                here = (s.position_ned.north_m + vn * predict_s,
+                        s.position_ned.east_m + ve * predict_s)
+                ne = self._frames.vehicle_route_ne(s)
+                if pending is not None and pending.done() and ne is not None:
+                    assert conflict is not None
+                    replanned = self._take_replan(pending, conflict, record, fly, ne,
+                                                  math.hypot(vn, ve))
+                    pending = None
+                    if replanned is not None:
+                        path, conflict, retry_at = replanned, None, math.inf
+                    else:
+                        retry_at = path.tracker.progress_m + DEFER_STEP_M
+                        if conflict[0] == "path" and conflict[2] < self.safety_radius_m:
+                            raise _MustBrake(self._brake_reason(conflict, "no new path"))
+                changed = tuple(fly.obstacles) != seen
+                if pending is None and ne is not None and (
+                        changed or (conflict is not None
+                                    and path.tracker.progress_m >= retry_at)):
+                    seen = tuple(fly.obstacles)
+                    conflict = self._conflict(path, seen, fly)
+                    if conflict is not None:
+                        lead = fly.lead_s + record.plan_time_s * fly.time_scale
+                        ahead = (ne[0] + vn * lead, ne[1] + ve * lead)
+                        log.warning("avoid.replan", kind=conflict[0], obstacle=conflict[1],
+                                    metres=round(conflict[2], 2), from_ne=_r(ahead),
+                                    obstacles=len(seen))
+                        pending = asyncio.create_task(asyncio.to_thread(
+                            self._plan, ahead, fly.row, list(seen), escape=False),
+                            name="avoid:replan")
+                cmd = path.tracker.command(here)
+                if ne is not None:
+                    record.flown_ne.append(_r(ne))
+                # At the rejoin point with a replan still running, fly on along the runout.
+                if cmd.progress_m >= path.rejoin_s - REJOIN_TOLERANCE_M and pending is None:
+                    if conflict is not None and (conflict[0] == "path"
+                                                 or conflict[2] < fly.brake_past_rejoin_m):
+                        raise _MustBrake(self._brake_reason(conflict, "at the rejoin point"))
+                    log.info("avoid.rejoin_reached", progress_m=round(cmd.progress_m, 2),
+                             cross_track_m=round(cmd.cross_track_m, 2),
+                             open_conflict=None if conflict is None else conflict[0])
+                    record.rejoin_ne = record.planned_ne[-1] if record.planned_ne else None
+                    assert record.rejoin_ne is not None
+                    session.release()
+                    await fly.rejoin(record.rejoin_ne)
+                    return
+                heading = _heading_deg(cmd.velocity)
+                if heading is not None:
+                    yaw = heading
+                target = PositionNed(*cmd.position, down)
+                if self._before_setpoint is not None:
+                    await self._before_setpoint(index, target)
+                await session.set(target, yaw, velocity=VelocityNed(*cmd.velocity, 0.0))
+                index += 1
+                now = time.monotonic()
+                if cmd.progress_m > best + STALL_PROGRESS_M:
+                    best, best_t = cmd.progress_m, now
+                elif now - best_t > STALL_TIMEOUT_S:
+                    raise FlightError("avoid.fly", "TIMEOUT",
+                                      f"no progress along the detour for {STALL_TIMEOUT_S} s "
+                                      f"(at {cmd.progress_m:.1f} of {path.rejoin_s:.1f} m)")
+                await asyncio.sleep(SETPOINT_PERIOD_S)
+        finally:
+            if pending is not None and not pending.done():
+                pending.cancel()
+                await asyncio.wait({pending})
+
+    @staticmethod
+    def _brake_reason(conflict: tuple[str, int, float], when: str) -> str:
+        kind, obstacle, metres = conflict
+        what = ("the path passes" if kind == "path" else "it lies")
+        return (f"obstacle {obstacle} found mid-detour ({what} {metres:.2f} m away: {kind}); "
+                f"{when}")
+
+    def _conflict(self, path: _Path, obstacles: Sequence[Circle],
+                  fly: _FlyArgs) -> tuple[str, int, float] | None:
+        """The first conflict of the rest of ``path`` with ``obstacles`` (see :meth:`_produce`)."""
+        # The tracker's arc length is along the PX4-frame copy; the two frames differ by a
+        # rotation of micro-degrees, so the same length cuts the route-frame polyline.
+        rest = remainder(path.waypoints_ne, min(path.tracker.progress_m, path.rejoin_s))
+        return detour_conflict(
+            rest, fly.row, obstacles, rejoin_along_m=path.rejoin_along_m,
+            inflation_m=self.safety_radius_m + TRACKING_ALLOWANCE_M / 2,
+            clear_past_m=fly.clear_past_rejoin_m,
+            resolution_m=self._cfg.avoidance.grid_resolution_m)
+
+    def _take_replan(self, pending: asyncio.Task[Detour], conflict: tuple[str, int, float],
+                     record: DetourRecord, fly: _FlyArgs, ne: NE, speed: float) -> _Path | None:
+        """The new path to fly from ``ne``, or None when no path was found (see
+        :meth:`_produce` for what follows)."""
+        kind, obstacle, metres = conflict
+        entry: dict[str, object] = {"kind": kind, "obstacle": obstacle,
+                                    "metres": round(metres, 3), "at_ne": list(_r(ne))}
+        record.replans.append(entry)
+        try:
+            detour = pending.result()
+        except NoPathError as err:
+            entry["outcome"] = "no_path"
+            log.warning("avoid.replan_no_path", reason=str(err), kind=kind,
+                        metres=round(metres, 2), retry_after_m=DEFER_STEP_M)
+            return None
+        detour = dataclasses.replace(detour, waypoints_ne=(ne, *detour.waypoints_ne))
+        new = self._path(detour, fly.row, cruise_mps=fly.cruise_mps, start_speed=speed)
+        record.earlier_plans.append(record.planned_ne)
+        self._note_plan(record, detour, record.row_index)
+        record.obstacles = [(c.x, c.y, 2 * c.radius_m) for c in fly.obstacles]
+        entry["outcome"] = "replanned"
+        log.info("avoid.replanned", length_m=round(detour.length_m, 2),
+                 rejoin_ne=_r(detour.rejoin_ne), replans=len(record.replans))
+        return new
+
+
+class _MustBrake(Exception):
+    """A detour that can no longer be flown and has no replacement from motion."""
+
+
+@dataclass
+class _Path:
+    """The path being flown: route-frame waypoints to the rejoin point, the tracker on its
+    PX4-frame copy (with the runout), the arc length of the rejoin point along that copy."""
+
+    waypoints_ne: tuple[NE, ...]
+    tracker: PathTracker
+    rejoin_s: float
+    rejoin_along_m: float
+
+
+@dataclass(frozen=True)
+class _FlyArgs:
+    """What :meth:`AvoidanceExecutor.execute` was told, for the flight of its detours."""
+
+    row: Row
+    obstacles: Sequence[Circle]
+    cruise_mps: float
+    rejoin: RejoinHook
+    time_scale: float
+    lead_s: float
+    clear_past_rejoin_m: float
+    brake_past_rejoin_m: float
 
 
 def _velocity_ne(s: VehicleState) -> NE:

@@ -743,7 +743,9 @@ class SprayRun:
         record = await executor.execute(
             row_index, self._obstacles, cruise_mps=cruise, rejoin=rejoin, from_motion=not late,
             brake_if_no_path=False, on_start=started,
-            lead_s=self._cfg.avoidance.latency_s * self._time_scale, time_scale=self._time_scale)
+            lead_s=self._cfg.avoidance.latency_s * self._time_scale, time_scale=self._time_scale,
+            clear_past_rejoin_m=self.planning_horizon(cruise),
+            brake_past_rejoin_m=self.warning_distance(cruise))
         self._avoiding = ()
         record.trigger = self._trigger
         if record.outcome == "deferred":

@@ -175,6 +175,48 @@ def plan_detour(
     )
 
 
+def detour_conflict(remaining_ne: Sequence[NE], row: Row, obstacles: Sequence[Circle], *,
+                    rejoin_along_m: float, inflation_m: float, clear_past_m: float,
+                    resolution_m: float) -> tuple[str, int, float] | None:
+    """Whether a detour being flown still holds against ``obstacles`` (all known now).
+
+    A detour is planned against the obstacles known when it starts; one confirmed or refined
+    while it is flown (a second obstacle that came into the radar's reach, a wider estimate)
+    can make it unsafe. ``remaining_ne`` is the part still to fly, to the rejoin point at
+    ``rejoin_along_m`` along ``row``. Returns ``(kind, obstacle index, metres)`` of the first
+    conflict, None when there is none:
+
+    * ``"path"``: the remaining path comes within ``inflation_m`` of an obstacle surface
+      (metres: the clearance);
+    * ``"past_rejoin"``: an obstacle in the row's corridor (its disc inflated by
+      ``inflation_m`` plus one cell reaches the row line) is not behind the rejoin point and
+      its surface lies less than ``clear_past_m`` past it (metres: surface minus rejoin) — the
+      mission would resume into it with less room than the caller needs (the planning
+      horizon: a detour from motion, not a brake, for the next one).
+
+    Pure; the flight layer replans from motion on a conflict (:mod:`avoidd.flight.avoidance`).
+    """
+    d = np.array(row.direction)
+    start_row = np.array(row.start_ned)
+    if len(remaining_ne) >= 1 and obstacles:
+        points = list(remaining_ne) if len(remaining_ne) > 1 else [remaining_ne[0]] * 2
+        for i, ob in enumerate(obstacles):
+            c = _polyline_clearance(points, [ob], resolution_m)
+            if c < inflation_m:
+                return ("path", i, c)
+    for i, ob in enumerate(obstacles):
+        rel = np.array([ob.x, ob.y]) - start_row
+        s = float(np.dot(rel, d))
+        t = float(rel[0] * -d[1] + rel[1] * d[0])
+        reach = ob.radius_m + inflation_m
+        if abs(t) > reach + resolution_m or s + reach <= rejoin_along_m:
+            continue
+        past = s - ob.radius_m - rejoin_along_m
+        if past < clear_past_m:
+            return ("past_rejoin", i, past)
+    return None
+
+
 #: Directions tried for the way out, degrees from straight away from the nearest obstacle.
 _ESCAPE_ANGLES_DEG = (0, 15, -15, 30, -30, 45, -45, 60, -60, 75, -75)
 

@@ -167,6 +167,19 @@ def _cos_turn(a: NE, b: NE, c: NE) -> float:
     return (u[0] * w[0] + u[1] * w[1]) / (lu * lw)
 
 
+def remainder(points: Sequence[NE], s: float) -> list[NE]:
+    """The part of the polyline ``points`` after arc length ``s`` (its point at ``s`` first);
+    the last point alone when ``s`` is at or past the end."""
+    travelled = 0.0
+    for i, (a, b) in enumerate(pairwise(points)):
+        seg = math.dist(a, b)
+        if travelled + seg > s:
+            u = max(0.0, s - travelled) / seg
+            return [(a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1])), *points[i + 1:]]
+        travelled += seg
+    return [points[-1]]
+
+
 def extend(points: Sequence[NE], direction: NE, length_m: float) -> list[NE]:
     """``points`` with one more vertex ``length_m`` beyond the last along unit ``direction``."""
     last = points[-1]
