@@ -4,6 +4,7 @@
 
     AvoiddError                 every error avoidd raises on purpose
     ├── ConfigError             a config file is unreadable or invalid (file + every problem)
+    ├── FieldImportError        a GCS file (.plan, KML, KMZ) cannot become a field (file + where)
     ├── MapFormatError          a grid-map file (MovingAI .map/.scen) is malformed (file + line)
     ├── NoPathError             no safe path: goal unreachable (start, goal, expanded, reason)
     ├── CoverageError           a field cannot be covered by spray rows (reason)
@@ -47,6 +48,25 @@ class ConfigError(AvoiddError):
         self.problems = list(problems)
         lines = "\n".join(f"  {self.path}: {p}" for p in self.problems)
         super().__init__(f"{self.path}: {len(self.problems)} problem(s)\n{lines}")
+
+
+class FieldImportError(AvoiddError):
+    """A field drawn in a ground-control station could not be imported.
+
+    Carries the file and every problem found; a problem's ``key`` says where in *that* file
+    (a JSON key path such as ``mission.items[2].polygon``, a KML element with its line, or
+    the command-line option that gave the value), ``""`` for the file as a whole.
+    """
+
+    def __init__(self, path: Path | str, problems: list[ConfigProblem]) -> None:
+        self.path = Path(path)
+        self.problems = list(problems)
+        super().__init__("\n".join(self.lines()))
+
+    def lines(self) -> list[str]:
+        """One ``FILE: WHERE: REASON`` line per problem (``FILE: REASON`` for the whole file)."""
+        return [f"{self.path}: {p.key}: {p.reason}" if p.key else f"{self.path}: {p.reason}"
+                for p in self.problems]
 
 
 class MapFormatError(AvoiddError):

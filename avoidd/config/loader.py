@@ -59,6 +59,16 @@ def load_any(path: str | os.PathLike[str]) -> VehicleConfig | FieldConfig:
     return _validate(path, data, _MODELS[kind], [])
 
 
+def validate_field(data: dict[str, Any], source: str | os.PathLike[str]) -> FieldConfig:
+    """Validate a field that is not a file yet (one imported from a planning tool) exactly as
+    :func:`load_field` checks a file; problems are raised as a :class:`ConfigError` keyed as
+    in a field file and naming ``source``. Nothing is read or logged."""
+    try:
+        return FieldConfig.model_validate({**data, "kind": "field"})
+    except ValidationError as err:
+        raise ConfigError(Path(source), _translate(err, FieldConfig)) from err
+
+
 @overload
 def _load_as(path: Path, expected: Literal["vehicle"]) -> VehicleConfig: ...
 @overload
