@@ -669,7 +669,7 @@ def _kml(data: bytes, source: str, fmt: Format, placemark: str | None,
         zones += _kml_rings(kml, inner, label)
     notes = [f"{kml.label(pm)}: another Polygon Placemark, not imported"
              for pm, _ in candidates if pm is not chosen]
-    return FieldDraft(source, fmt, boundary, tuple(zones), None, tuple(notes))
+    return FieldDraft(source, fmt, boundaries[0], tuple(zones), None, tuple(notes))
 
 
 def _choose_placemark(kml: _Kml, candidates: list[tuple[Element, list[Element]]],
