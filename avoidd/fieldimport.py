@@ -654,7 +654,7 @@ def _kml(data: bytes, source: str, fmt: Format, placemark: str | None,
     if len(polygons) > 1:
         at = ", ".join(str(kml.line(p)) for p in polygons)
         _fail(label, f"has {len(polygons)} Polygons (lines {at}) in a MultiGeometry; a field "
-              "has one boundary: split the Placemark, or choose one with --placemark")
+              "has one boundary: make one Placemark per polygon")
     polygon = polygons[0]
     outers = polygon.findall(kml.q("outerBoundaryIs"))
     if len(outers) != 1:
