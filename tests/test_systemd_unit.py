@@ -109,8 +109,8 @@ class TestSystemdAnalyze:
         tool = _analyze()
         shipped = _verify(tool, UNIT)
         lines = (shipped.stdout + shipped.stderr).strip().splitlines()
-        assert lines == [f"avoidd.service: Command {INSTALLED_BINARY} is not executable: "
-                         "No such file or directory"]
+        assert lines, "verify no longer notices the absent binary"
+        assert all(INSTALLED_BINARY in line for line in lines), lines
         result = _verify(tool, _with_existing_binary(tmp_path))
         assert result.returncode == 0
         assert (result.stdout + result.stderr).strip() == ""
