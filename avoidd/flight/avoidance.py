@@ -77,7 +77,7 @@ from avoidd.planning.coverage import Route, Row
 from avoidd.planning.detour import Detour, detour_conflict, plan_detour
 from avoidd.planning.geo import LocalFrame
 from avoidd.planning.raster import Circle, clearance_m, inflation_m
-from avoidd.planning.trajectory import PathTracker, extend, remainder
+from avoidd.planning.trajectory import PathTracker, extend, remainder, section
 
 log = structlog.get_logger()
 
@@ -118,6 +118,8 @@ STALL_TIMEOUT_S = 20.0
 #: An unresolved conflict mid-detour (no new path yet) is planned again this much further
 #: along the path, metres.
 DEFER_STEP_M = 1.0
+#: A replan mid-detour starts at least this far along the old path, metres (see _splice).
+SPLICE_MIN_M = 2.0
 
 #: Added to the obstacle inflation when planning, metres. The planned path keeps the safety
 #: radius (half the wheelbase + ``safety_margin_m``) from every obstacle, and its turning points
@@ -512,14 +514,15 @@ class AvoidanceExecutor:
         obstacle surface, or an obstacle on the row less than ``clear_past_rejoin_m`` past the
         rejoin point (a second obstacle just behind the first, confirmed only once the
         vehicle came within radar reach of it: rejoining there would meet it inside its
-        braking distance). Then a new detour around every known obstacle is planned from
-        where the vehicle will be after the latency and the last planning time, in a worker
-        thread while the setpoints go on, and flown from where the vehicle is then, at its
-        speed. No new path yet (typically: the far side of an obstacle just confirmed at the
+        braking distance). Then a new detour around every known obstacle is planned from a
+        splice point on the old path a stopping distance ahead (:meth:`_splice`), in a worker
+        thread while the setpoints go on; the old path to the splice point and the new plan
+        from it become the path flown. No new path yet (typically: the far side of an obstacle just confirmed at the
         radar's reach lies beyond the planning grid) → the old path goes on and the plan is
         tried again every :data:`DEFER_STEP_M` of progress; :class:`_MustBrake` ends the
         offboard flight (PX4 Hold brakes, the caller plans from the stop) only when waiting
-        is not safe: the path itself passes inside the safety radius, or the rejoin point is
+        is not safe: the path itself passes inside the safety radius (or does so before the
+        splice point, where no new plan can take over), or the rejoin point is
         reached with the conflict open and a path conflict or less than
         ``brake_past_rejoin_m`` (the braking point) of room past it. With more room the
         mission resumes and its own trigger takes the next obstacle from motion.
@@ -530,6 +533,7 @@ class AvoidanceExecutor:
         seen = tuple(fly.obstacles)
         pending: asyncio.Task[Detour] | None = None
         conflict: tuple[str, int, float] | None = None
+        prefix: list[NE] | None = None  # the old path kept until the splice point
         retry_at = math.inf  # progress (m) at which an unresolved conflict is planned again
         try:
             while True:
@@ -543,7 +547,8 @@ class AvoidanceExecutor:
                 ne = self._frames.vehicle_route_ne(s)
                 if pending is not None and pending.done() and ne is not None:
                     assert conflict is not None
-                    replanned = self._take_replan(pending, conflict, record, fly, ne,
+                    assert prefix is not None
+                    replanned = self._take_replan(pending, conflict, record, fly, prefix,
                                                   math.hypot(vn, ve))
                     pending = None
                     if replanned is not None:
@@ -559,13 +564,15 @@ class AvoidanceExecutor:
                     seen = tuple(fly.obstacles)
                     conflict = self._conflict(path, seen, fly)
                     if conflict is not None:
-                        lead = fly.lead_s + record.plan_time_s * fly.time_scale
-                        ahead = (ne[0] + vn * lead, ne[1] + ve * lead)
+                        prefix = self._splice(path, seen, record, fly, math.hypot(vn, ve))
+                        if prefix is None:
+                            raise _MustBrake(self._brake_reason(
+                                conflict, "within the stopping distance"))
                         log.warning("avoid.replan", kind=conflict[0], obstacle=conflict[1],
-                                    metres=round(conflict[2], 2), from_ne=_r(ahead),
-                                    obstacles=len(seen))
+                                    metres=round(conflict[2], 2), from_ne=_r(prefix[-1]),
+                                    splice_m=round(_length(prefix), 2), obstacles=len(seen))
                         pending = asyncio.create_task(asyncio.to_thread(
-                            self._plan, ahead, fly.row, list(seen), escape=False),
+                            self._plan, prefix[-1], fly.row, list(seen), escape=False),
                             name="avoid:replan")
                 cmd = path.tracker.command(here)
                 if ne is not None:
@@ -623,13 +630,40 @@ class AvoidanceExecutor:
             clear_past_m=fly.clear_past_rejoin_m,
             resolution_m=self._cfg.avoidance.grid_resolution_m)
 
+    def _splice(self, path: _Path, obstacles: Sequence[Circle], record: DetourRecord,
+                fly: _FlyArgs, speed: float) -> list[NE] | None:
+        """The old path from the vehicle's projection on it to the splice point, where the
+        new plan starts (route frame); None when that stretch itself passes inside the safety
+        radius of an obstacle (there is no time to turn off before it).
+
+        The splice point lies along the old path by what the vehicle flies during the latency
+        and the planning time plus its stopping distance from its speed (the vehicle file's
+        ``[braking]``) and :data:`SPLICE_MIN_M`: a new plan started beside the vehicle can
+        turn the other way round an obstacle (a 100° turn at 5 m/s overshot 9 m, into the
+        pole); from the splice point on, any corner of the new plan is at least a stopping
+        distance ahead, so the tracker's corner speeds can be met.
+        """
+        lead = fly.lead_s + record.plan_time_s * fly.time_scale
+        ahead = max(SPLICE_MIN_M, speed * lead + self._cfg.braking.stop_distance_at(speed))
+        done = path.tracker.progress_m
+        route_pts = extend(list(path.waypoints_ne), fly.row.direction, REJOIN_RUNOUT_M)
+        prefix = section(route_pts, done, done + ahead)
+        if len(prefix) < 2:
+            prefix = [prefix[0], prefix[0]]
+        c = detour_conflict(prefix, fly.row, obstacles, rejoin_along_m=math.inf,
+                            inflation_m=self.safety_radius_m, clear_past_m=0.0,
+                            resolution_m=self._cfg.avoidance.grid_resolution_m)
+        return None if c is not None else prefix
+
     def _take_replan(self, pending: asyncio.Task[Detour], conflict: tuple[str, int, float],
-                     record: DetourRecord, fly: _FlyArgs, ne: NE, speed: float) -> _Path | None:
-        """The new path to fly from ``ne``, or None when no path was found (see
-        :meth:`_produce` for what follows)."""
+                     record: DetourRecord, fly: _FlyArgs, prefix: list[NE],
+                     speed: float) -> _Path | None:
+        """The new path: ``prefix`` (the old path from the vehicle to the splice point), then
+        the new plan from there; None when no path was found (see :meth:`_produce`)."""
         kind, obstacle, metres = conflict
         entry: dict[str, object] = {"kind": kind, "obstacle": obstacle,
-                                    "metres": round(metres, 3), "at_ne": list(_r(ne))}
+                                    "metres": round(metres, 3), "at_ne": list(_r(prefix[0])),
+                                    "splice_ne": list(_r(prefix[-1]))}
         record.replans.append(entry)
         try:
             detour = pending.result()
@@ -638,7 +672,10 @@ class AvoidanceExecutor:
             log.warning("avoid.replan_no_path", reason=str(err), kind=kind,
                         metres=round(metres, 2), retry_after_m=DEFER_STEP_M)
             return None
-        detour = dataclasses.replace(detour, waypoints_ne=(ne, *detour.waypoints_ne))
+        # The plan's first point is the splice point's cell centre: the splice point itself
+        # instead, so no jog of a fraction of a cell makes a corner the tracker slows for.
+        waypoints = (*prefix, *detour.waypoints_ne[1:])
+        detour = dataclasses.replace(detour, waypoints_ne=waypoints)
         new = self._path(detour, fly.row, cruise_mps=fly.cruise_mps, start_speed=speed)
         record.earlier_plans.append(record.planned_ne)
         self._note_plan(record, detour, record.row_index)
@@ -676,6 +713,10 @@ class _FlyArgs:
     lead_s: float
     clear_past_rejoin_m: float
     brake_past_rejoin_m: float
+
+
+def _length(points: Sequence[NE]) -> float:
+    return sum(math.dist(a, b) for a, b in pairwise(points))
 
 
 def _velocity_ne(s: VehicleState) -> NE:

@@ -180,6 +180,23 @@ def remainder(points: Sequence[NE], s: float) -> list[NE]:
     return [points[-1]]
 
 
+def section(points: Sequence[NE], s0: float, s1: float) -> list[NE]:
+    """The part of the polyline ``points`` between arc lengths ``s0`` and ``s1`` (clamped to
+    the polyline; at least one point)."""
+    rest = remainder(points, s0)
+    length = max(0.0, s1 - max(0.0, s0))
+    out = [rest[0]]
+    for a, b in pairwise(rest):
+        seg = math.dist(a, b)
+        if seg >= length:
+            u = length / seg if seg > 0 else 0.0
+            out.append((a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1])))
+            return out
+        out.append(b)
+        length -= seg
+    return out
+
+
 def extend(points: Sequence[NE], direction: NE, length_m: float) -> list[NE]:
     """``points`` with one more vertex ``length_m`` beyond the last along unit ``direction``."""
     last = points[-1]
