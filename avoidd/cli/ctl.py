@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from avoidd.cli import braketest, calibrate, camera, detect, radar, validate
+from avoidd.cli import braketest, calibrate, camera, detect, operator, radar, validate
 from avoidd.cli._common import run_program
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     return run_program("avoidctl", "Operator and bring-up tools for avoidd.",
-                       [validate, radar, camera, calibrate, detect, braketest], argv)
+                       [validate, radar, camera, calibrate, detect, braketest, operator], argv)
