@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import copy
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from avoidd.config import load_field, load_vehicle
 from avoidd.control.api import (
@@ -26,7 +28,10 @@ from avoidd.control.api import (
     Status,
     Subscription,
 )
+from avoidd.control.server import ControlServer
 from avoidd.flight.spray_run import plan_spray_route
+
+T = TypeVar("T")
 
 ROOT = Path(__file__).resolve().parent.parent
 FIELD_FILE = ROOT / "configs" / "fields" / "jiangsu-test-field.toml"
@@ -256,3 +261,58 @@ class StubController:
         self.sensors["blind"] = reason
         self.bus.event("sensing.camera_lost", reason=reason)
         self.bus.status(self.snapshot())
+
+
+class ServerThread:
+    """A :class:`ControlServer` with a :class:`StubController` on an event loop of its own
+    thread, for tests that run ``avoidctl`` (which runs its own ``asyncio.run``) in the
+    test's thread or in a terminal. :meth:`call` runs a function in the loop's thread."""
+
+    def __init__(self, path: Path, **options: Any) -> None:
+        self.path = path
+        self.stub: StubController
+        self._options = options
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="control-server",
+                                        daemon=True)
+        self.server: ControlServer
+
+    def __enter__(self) -> ServerThread:
+        self._thread.start()
+        self.run(self._start())
+        return self
+
+    async def _start(self) -> None:
+        self.stub = StubController()
+        self.server = ControlServer(self.stub, path=self.path, **self._options)
+        await self.server.start()
+
+    def run(self, coro: Coroutine[Any, Any, T], timeout: float = 10.0) -> T:
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result(timeout)
+
+    def call(self, fn: Callable[[], T]) -> T:
+        async def wrapper() -> T:
+            return fn()
+        return self.run(wrapper())
+
+    def later(self, coro: Coroutine[Any, Any, Any]) -> concurrent.futures.Future[Any]:
+        """Run ``coro`` in the loop without waiting for it."""
+        return asyncio.run_coroutine_threadsafe(coro, self._loop)
+
+    def __exit__(self, *exc: object) -> None:
+        try:
+            self.run(self.server.aclose())
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(10)
+            self._loop.close()
+
+
+async def until_subscribed(stub: StubController, timeout: float = 10.0) -> None:
+    """Wait (polling) until a client has subscribed to ``stub``'s bus."""
+    for _ in range(int(timeout / 0.01)):
+        if stub.bus.subscribers:
+            return
+        await asyncio.sleep(0.01)
+    msg = "nobody subscribed"
+    raise TimeoutError(msg)

@@ -116,6 +116,9 @@ class TestParseRequest:
         (b'{"cmd": "status"', "bad_request", "not JSON"),
         (b"[1, 2]", "bad_request", "must be a JSON object, got an array"),
         (b'"status"', "bad_request", "must be a JSON object, got a string"),
+        (b"[" * 100_000, "bad_request", "not usable JSON: RecursionError"),
+        (b'{"cmd": "status", "id": ' + b"9" * 5000 + b"}", "bad_request",
+         "not usable JSON: ValueError: Exceeds the limit"),
         (b'{"cmd": "takeoff"}', "unknown_command", "unknown command 'takeoff'"),
         (b'{"cmd": 7}', "bad_request", "cmd: Input should be a valid string"),
         (b'{"cmd": "status", "argz": {}}', "bad_request", "argz: Extra inputs"),
@@ -282,6 +285,14 @@ class TestCommands:
             with pytest.raises(ControlConnectionError, match="connection refused"):
                 await ControlClient.connect(dead)
 
+    @pytest.mark.skipif(os.geteuid() == 0, reason="root connects whatever the socket's mode")
+    async def test_permission_denied_names_the_group(self) -> None:
+        """A socket the user may not open: the message says so and names its group."""
+        async with serving() as (_, _, path):
+            os.chmod(path, 0)
+            with pytest.raises(ControlConnectionError, match=r"permission denied .*group"):
+                await ControlClient.connect(path)
+
     async def test_daemon_closing_mid_request(self) -> None:
         """The server closing while a request waits gives ControlConnectionError."""
         stub = StubController()
@@ -312,6 +323,44 @@ class TestBadInput:
                              "bad_request", "bad_request", "bad_request"]
             assert (await raw.ask("status", request_id=5))["ok"] is True
             assert stub.calls == [("status",)]
+            await raw.close()
+
+    async def test_a_lone_surrogate_id_is_echoed(self) -> None:
+        """An id JSON can carry but UTF-8 cannot (a lone surrogate) comes back escaped."""
+        async with serving() as (_, _, path):
+            raw = await Raw.open(path)
+            await raw.send(b'{"id": "\\ud800", "cmd": "nope"}\n')
+            reply = await raw.line()
+            assert reply is not None
+            assert reply["id"] == "\ud800"
+            assert error_of(reply)[0] == "unknown_command"
+            await raw.close()
+
+    async def test_subscribe_failing_status_ends_the_subscription(self) -> None:
+        """A controller bug while subscribing: an ``internal`` reply, the subscription
+        closed on the bus, and the connection closed."""
+        async with serving() as (_, stub, path):
+            raw = await Raw.open(path)
+            stub.fail = KeyError("link")
+            with capture_logs():
+                assert error_of(await raw.ask("subscribe"))[0] == "internal"
+            await raw.expect_eof()
+            assert stub.bus.subscribers == 0
+            await raw.close()
+
+    async def test_an_event_that_is_not_json_is_skipped(self) -> None:
+        """A published line JSON cannot encode is logged and skipped; the stream goes on."""
+        async with serving() as (_, stub, path):
+            raw = await Raw.open(path)
+            assert (await raw.ask("subscribe"))["ok"]
+            with capture_logs() as logs:
+                stub.bus.event("bad", value=object())
+                stub.bus.event("good")
+                line = await raw.line()
+            assert line is not None
+            assert line["name"] == "good"
+            assert [e["event"] for e in logs if e["log_level"] == "error"] == [
+                "control.event_not_json"]
             await raw.close()
 
     async def test_blank_lines_are_ignored(self) -> None:

@@ -190,6 +190,9 @@ def parse_request(line: bytes) -> Request:
     except json.JSONDecodeError as err:
         msg = f"request is not JSON: {err.msg} at column {err.colno}"
         raise RequestError(ErrorCode.BAD_REQUEST, msg) from None
+    except (ValueError, RecursionError) as err:    # a 5000-digit number, [[[[...]]]]
+        msg = f"request is not usable JSON: {type(err).__name__}: {str(err)[:80]}"
+        raise RequestError(ErrorCode.BAD_REQUEST, msg) from None
     if not isinstance(raw, dict):
         msg = f"request must be a JSON object, got {_json_kind(raw)}"
         raise RequestError(ErrorCode.BAD_REQUEST, msg)
@@ -211,8 +214,9 @@ def parse_request(line: bytes) -> Request:
 
 
 def encode(line: dict[str, Any]) -> bytes:
-    """One JSON line (``TypeError``/``ValueError`` if ``line`` is not JSON-encodable)."""
-    return json.dumps(line, separators=(",", ":"), ensure_ascii=False).encode("utf-8") + b"\n"
+    """One JSON line (``TypeError``/``ValueError`` if ``line`` is not JSON-encodable).
+    ASCII with escapes: a lone surrogate a client sent as ``"\\ud800"`` is echoed intact."""
+    return json.dumps(line, separators=(",", ":")).encode("ascii") + b"\n"
 
 
 def error_reply(request_id: Any, err: CommandError) -> dict[str, Any]:
@@ -548,11 +552,15 @@ class ControlServer:
                      message=err.message)
             return encode(error_reply(request.id, err))
         except Exception as err:
-            log.exception("control.internal_error", conn=n, cmd=cmd)
-            internal = CommandError(ErrorCode.INTERNAL,
-                                    f"{cmd}: internal error ({type(err).__name__}: {err}); "
-                                    "see the avoidd log")
-            return encode(error_reply(request.id, internal))
+            return self._internal(n, request, err)
+
+    def _internal(self, n: int, request: Request, err: Exception) -> bytes:
+        """Log a controller bug with its traceback (called in its ``except``); its reply."""
+        log.exception("control.internal_error", conn=n, cmd=request.cmd)
+        internal = CommandError(ErrorCode.INTERNAL,
+                                f"{request.cmd}: internal error ({type(err).__name__}: {err}); "
+                                "see the avoidd log")
+        return encode(error_reply(request.id, internal))
 
     async def _dispatch(self, request: Request) -> dict[str, Any]:
         c, args = self._controller, request.args
@@ -574,28 +582,37 @@ class ControlServer:
     async def _stream(self, n: int, request: Request, writer: asyncio.StreamWriter,
                       reader: asyncio.StreamReader) -> None:
         """``subscribe``: the current status, then the subscription's lines until the peer
-        closes, the subscription is dropped or the server closes."""
+        closes, the subscription is dropped or the server closes. Subscribing comes first,
+        so that no event between the status and the stream is lost."""
         try:
             sub = self._controller.subscribe()
-            status = await self._controller.status()
-        except CommandError as err:
-            await self._send(writer, encode(error_reply(request.id, err)))
-            return
-        except Exception:
-            log.exception("control.internal_error", conn=n, cmd="subscribe")
-            internal = CommandError(ErrorCode.INTERNAL, "subscribe: internal error; see the log")
-            await self._send(writer, encode(error_reply(request.id, internal)))
+        except Exception as err:
+            await self._send(writer, self._internal(n, request, err))
             return
         self._subs.add(sub)
-        # Ours: it ends the subscription when the peer closes, and is cancelled and awaited here.
-        watcher = asyncio.create_task(_close_on_eof(reader, sub), name=f"control:eof{n}")
+        watcher: asyncio.Task[None] | None = None
         try:
-            reply = encode({"id": request.id, "ok": True, "result": {"status": status}})
+            try:
+                status = await self._controller.status()
+                reply = encode({"id": request.id, "ok": True, "result": {"status": status}})
+            except CommandError as err:
+                await self._send(writer, encode(error_reply(request.id, err)))
+                return
+            except Exception as err:
+                await self._send(writer, self._internal(n, request, err))
+                return
             if not await self._send(writer, reply):
                 return
+            # Ours: it ends the subscription at the peer's EOF; cancelled and awaited below.
+            watcher = asyncio.create_task(_close_on_eof(reader, sub), name=f"control:eof{n}")
             log.info("control.subscribed", conn=n)
             while (line := await sub.get()) is not None and not sub.overflowed:
-                if not await self._send(writer, encode(line)):
+                try:
+                    data = encode(line)
+                except (TypeError, ValueError) as err:
+                    log.error("control.event_not_json", conn=n, error=str(err))
+                    continue
+                if not await self._send(writer, data):
                     return
             if sub.overflowed:
                 log.warning("control.subscriber_dropped", conn=n, reason="too slow")
@@ -603,8 +620,9 @@ class ControlServer:
         finally:
             sub.close()
             self._subs.discard(sub)
-            watcher.cancel()
-            await asyncio.wait({watcher})
+            if watcher is not None:
+                watcher.cancel()
+                await asyncio.wait({watcher})
 
 
 async def _close_on_eof(reader: asyncio.StreamReader, sub: Subscription) -> None:

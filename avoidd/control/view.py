@@ -126,13 +126,16 @@ def _obstacles(run: RunStatus, events: Sequence[Mapping[str, Any]]) -> str:
 
 def _avoided(run: RunStatus) -> str:
     flown = run["detours_flown"]
-    text = f"{flown} detour{'s' if flown != 1 else ''} flown"
+    return f"{flown} detour{'s' if flown != 1 else ''} flown"
+
+
+def _detour(run: RunStatus) -> str:
     detour = run["detour"]
-    if detour is not None:
-        around = ",".join(f"#{i}" for i in detour["obstacles"]) or "?"
-        start = "braked first" if detour["start"] == "brake" else "from motion"
-        text += f"; DETOUR IN PROGRESS around {around} ({start})"
-    return text
+    if detour is None:
+        return "none"
+    around = ",".join(f"#{i}" for i in detour["obstacles"]) or "?"
+    start = "braked first" if detour["start"] == "brake" else "from motion"
+    return f"IN PROGRESS around {around} ({start})"
 
 
 def _run_lines(run: RunStatus | None, status: Status, width: int,
@@ -155,6 +158,7 @@ def _run_lines(run: RunStatus | None, status: Status, width: int,
         _row("Flight", f"{_num(run['speed_mps'], 'm/s')} at {_num(run['alt_m'], 'm')}"),
         _row("Obstacles", _obstacles(run, events)),
         _row("Avoided", _avoided(run)),
+        _row("Detour", _detour(run)),
     ]
 
 
