@@ -392,6 +392,18 @@ class TestRender:
         assert lines[-2:] == ["Field     no run",
                               f"          field {FIELD}: interrupted at row 2 of 4"]
 
+    def test_degraded_daemon_and_lost_link(self) -> None:
+        """Problems get a line each; a lost link and unknown quantities say so."""
+        status = _status(speed_mps=None, alt_m=None)
+        status["daemon"] = "degraded"
+        status["problems"] = ["vehicle link lost 3.2 s ago", "radar: no frames"]
+        status["link"]["connected"] = False
+        lines = render(status, [], 80)
+        assert lines[0] == "avoidd DEGRADED"
+        assert lines[1] == "Link      LOST (no vehicle link)"
+        assert lines[3:5] == ["Problem   vehicle link lost 3.2 s ago", "Problem   radar: no frames"]
+        assert "Flight    -- at --" in lines
+
     def test_ended_run_shows_reason(self) -> None:
         """A held run shows why."""
         lines = render(_status(state="held", reason="no path around obstacle 1", detour=None),

@@ -386,9 +386,11 @@ class TestBadInput:
             await raw.expect_eof()
             await raw.close()
             assert stub.calls == []
-            # A line of exactly the limit is still read.
+            # A line of exactly the limit (newline not counted) is still read.
             ok = await Raw.open(path, limit=2**20)
-            padded = json.dumps({"cmd": "status", "id": "x" * (MAX_LINE_BYTES - 40)}).encode()
+            bare = len(json.dumps({"cmd": "status", "id": ""}))
+            padded = json.dumps({"cmd": "status", "id": "x" * (MAX_LINE_BYTES - bare)}).encode()
+            assert len(padded) == MAX_LINE_BYTES
             await ok.send(padded + b"\n")
             reply = await ok.line()
             assert reply is not None

@@ -383,7 +383,11 @@ class ControlServer:
         try:
             st = os.lstat(self.path)
         except FileNotFoundError:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                msg = f"cannot create {self.path.parent}: {err.strerror or err}"
+                raise ControlSocketError(self.path, msg) from None
             return
         if not stat.S_ISSOCK(st.st_mode):
             raise ControlSocketError(self.path, "exists and is not a socket; not removing it")

@@ -11,9 +11,10 @@ Choices
 * **Never wraps**: every line is cut to ``width`` (the last kept character becomes ``~``),
   so a narrow terminal loses the ends of lines, not the layout. The bar shrinks with the width.
 * **Events** are shown generically (time, name, every other field as ``key=value``), so a new
-  event the daemon publishes shows without a change here. Two are also read for the panel:
-  ``run.obstacle_ahead`` (``obstacle``: index, ``surface_ahead_m``) gives the nearest obstacle
-  ahead on the row, and nothing else is needed: the rest comes from the status snapshot.
+  event the daemon publishes shows without a change here. The panel itself comes from the
+  status snapshot, except "nearest": the status has no vehicle position, so the latest
+  ``run.obstacle_ahead`` event (``obstacle``: its index, ``surface_ahead_m``) gives the
+  nearest obstacle ahead on the row; without one the panel lists the obstacles' positions.
 """
 
 from __future__ import annotations
