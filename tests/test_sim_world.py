@@ -25,6 +25,7 @@ from avoidd.config import CameraConfig, load_vehicle
 from avoidd.sensors.camera import Camera
 from avoidd.sensors.radar import RadarReader
 from sitl.vehicle.__main__ import options_from_args
+from sitl.vehicle.dynamics import Limits
 from sitl.vehicle.harness import SimVehicle, WorldArgs
 from sitl.world.camera import CameraRenderer
 from sitl.world.camera_server import CameraSensor
@@ -144,6 +145,14 @@ class TestCommandLine:
         assert opts.world.camera is None
         assert opts.world.radar_link == Path("/tmp/x")
         assert options_from_args([]).world is None
+
+    def test_the_vehicle_file_does_not_change_the_physics(self) -> None:
+        """The world's vehicle flies like PX4 SIH: the vehicle file's airframe numbers are
+        avoidd's planning limits (2 m/s² gentle acceleration), and taken as the body's limits
+        they capped every closed-loop flight at 2.2 m/s whatever the field's speed."""
+        opts = options_from_args(["--vehicle", str(VEHICLE_PATH), "--scene", "s.toml"])
+        assert opts.sim.limits == Limits()
+        assert Limits().max_accel_mps2 > 9.0  # SIH's 45° tilt, not the 2 m/s² of the file
 
     @pytest.mark.parametrize("argv", [
         ["--scene", "s.toml"],                       # no --vehicle to take the sensors from

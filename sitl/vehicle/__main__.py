@@ -83,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="boot position LAT,LON,ALT (deg, deg, m AMSL); default: the paper's "
                         "field at Jiangsu University")
     p.add_argument("--vehicle", type=Path,
-                   help="avoidd vehicle file (configs/vehicle.toml): take the airframe limits")
+                   help="avoidd vehicle file (configs/vehicle.toml): the sensors' mounting and "
+                        "models for --scene (the physics stay PX4 SIH's)")
     p.add_argument("--wind", type=lambda t: _floats(t, 2, "--wind"), default=(0.0, 0.0),
                    help="mean wind NORTH,EAST in m/s (default 0,0)")
     p.add_argument("--gust-std", type=float, default=0.0, help="gust std, m/s (default 0)")
@@ -139,13 +140,10 @@ def options_from_args(argv: Sequence[str] | None = None) -> RunOptions:
     if args.speed_factor <= 0:
         parser.error("--speed-factor must be > 0")
     world = _world_options(args, parser)
+    # The physics are PX4 SIH's (fitted to ../shared/data/px4-sih), never the vehicle file's
+    # airframe numbers: those are avoidd's planning limits (a gentle 2 m/s² for a full tank),
+    # and as the body's tilt limit against SIH's drag they held every flight below 2.2 m/s.
     limits = Limits()
-    if args.vehicle is not None:
-        from avoidd.config import load_vehicle
-
-        af = load_vehicle(args.vehicle).airframe
-        limits = Limits(max_speed_mps=af.max_speed_mps, max_accel_mps2=af.max_accel_mps2,
-                        max_brake_mps2=af.max_brake_mps2)
     lat, lon, alt = args.home
     obstacles: list[Obstacle] = []
     if args.obstacles is not None:
