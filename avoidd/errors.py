@@ -4,6 +4,7 @@
 
     AvoiddError                 every error avoidd raises on purpose
     ├── ConfigError             a config file is unreadable or invalid (file + every problem)
+    ├── ConfigDirError          the files of a config directory (every ConfigError in it)
     ├── MapFormatError          a grid-map file (MovingAI .map/.scen) is malformed (file + line)
     ├── NoPathError             no safe path: goal unreachable (start, goal, expanded, reason)
     ├── CoverageError           a field cannot be covered by spray rows (reason)
@@ -47,6 +48,15 @@ class ConfigError(AvoiddError):
         self.problems = list(problems)
         lines = "\n".join(f"  {self.path}: {p}" for p in self.problems)
         super().__init__(f"{self.path}: {len(self.problems)} problem(s)\n{lines}")
+
+
+class ConfigDirError(AvoiddError):
+    """A config directory (``avoidd serve --config-dir``) could not be used: every file's
+    :class:`ConfigError`, in the order the files were read."""
+
+    def __init__(self, errors: list[ConfigError]) -> None:
+        self.errors = list(errors)
+        super().__init__("\n".join(str(e) for e in self.errors))
 
 
 class MapFormatError(AvoiddError):

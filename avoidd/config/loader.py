@@ -10,10 +10,13 @@ is for.
 from __future__ import annotations
 
 import difflib
+import grp
 import json
 import os
 import re
 import sys
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, overload
 
@@ -21,8 +24,14 @@ import structlog
 from pydantic import BaseModel, ValidationError
 from pydantic_core import ErrorDetails
 
-from avoidd.config.models import CrossFieldError, FieldConfig, VehicleConfig
-from avoidd.errors import ConfigError, ConfigProblem
+from avoidd.config.models import (
+    DEFAULT_RUNTIME_DIR,
+    CrossFieldError,
+    FieldConfig,
+    ServiceConfig,
+    VehicleConfig,
+)
+from avoidd.errors import ConfigDirError, ConfigError, ConfigProblem
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -31,9 +40,14 @@ else:  # pragma: no cover - exercised only on Python 3.10
 
 _log = structlog.get_logger()
 
+Model = type[VehicleConfig] | type[FieldConfig] | type[ServiceConfig]
+AnyConfig = VehicleConfig | FieldConfig | ServiceConfig
+
+#: What ``load_any`` (``avoidctl validate``) tells apart by ``kind``.
 _MODELS: dict[str, type[VehicleConfig] | type[FieldConfig]] = {
     "vehicle": VehicleConfig, "field": FieldConfig,
 }
+_ALL_MODELS: dict[str, Model] = {**_MODELS, "service": ServiceConfig}
 _KIND_CHOICES = " or ".join(f'"{k}"' for k in _MODELS)
 _TOML_POSITION = re.compile(r"\s*\(at line (\d+), column (\d+)\)$")
 _MAX_SHOWN = 60
@@ -49,6 +63,11 @@ def load_field(path: str | os.PathLike[str]) -> FieldConfig:
     return _load_as(Path(path), "field")
 
 
+def load_service(path: str | os.PathLike[str]) -> ServiceConfig:
+    """Load and validate a service file (``kind = "service"``, ``avoidd.toml``)."""
+    return _load_as(Path(path), "service")
+
+
 def load_any(path: str | os.PathLike[str]) -> VehicleConfig | FieldConfig:
     """Load a vehicle or field file, choosing the model by its ``kind`` key."""
     path = Path(path)
@@ -56,29 +75,33 @@ def load_any(path: str | os.PathLike[str]) -> VehicleConfig | FieldConfig:
     kind = data.get("kind")
     if not isinstance(kind, str) or kind not in _MODELS:
         raise ConfigError(path, [_kind_problem(kind, _KIND_CHOICES)])
-    return _validate(path, data, _MODELS[kind], [])
+    config = _validate(path, data, _MODELS[kind], [])
+    assert not isinstance(config, ServiceConfig)
+    return config
 
 
 @overload
 def _load_as(path: Path, expected: Literal["vehicle"]) -> VehicleConfig: ...
 @overload
 def _load_as(path: Path, expected: Literal["field"]) -> FieldConfig: ...
-def _load_as(path: Path, expected: str) -> VehicleConfig | FieldConfig:
+@overload
+def _load_as(path: Path, expected: Literal["service"]) -> ServiceConfig: ...
+def _load_as(path: Path, expected: str) -> AnyConfig:
     data = _read_toml(path)
     kind = data.get("kind")
     problems: list[ConfigProblem] = []
     if kind != expected:
         problems.append(_kind_problem(kind, f'"{expected}"'))
-        if isinstance(kind, str) and kind in _MODELS:
-            # A file of the other kind: its keys would all be "unknown" here, which is noise.
+        if isinstance(kind, str) and kind in _ALL_MODELS:
+            # A file of another kind: its keys would all be "unknown" here, which is noise.
             raise ConfigError(path, problems)
         # Otherwise check the rest against the expected model to report everything at once.
         data = {**data, "kind": expected}
-    return _validate(path, data, _MODELS[expected], problems)
+    return _validate(path, data, _ALL_MODELS[expected], problems)
 
 
-def _validate(path: Path, data: dict[str, Any], model: type[VehicleConfig] | type[FieldConfig],
-              problems: list[ConfigProblem]) -> VehicleConfig | FieldConfig:
+def _validate(path: Path, data: dict[str, Any], model: Model,
+              problems: list[ConfigProblem]) -> AnyConfig:
     try:
         config = model.model_validate(data)
     except ValidationError as err:
@@ -207,3 +230,96 @@ def _toml_value(value: object) -> str:
     if isinstance(value, dict):
         return "{" + ", ".join(f"{k} = {_toml_value(v)}" for k, v in value.items()) + "}"
     return repr(value)
+
+
+# --------------------------------------------------------------------------------------------
+# The config directory of avoidd serve
+# --------------------------------------------------------------------------------------------
+
+VEHICLE_FILE = "vehicle.toml"
+SERVICE_FILE = "avoidd.toml"
+FIELDS_DIR = "fields"
+
+
+@dataclass(frozen=True)
+class ConfigDir:
+    """``avoidd serve``'s config directory, loaded: ``vehicle.toml``, ``avoidd.toml`` and every
+    ``fields/*.toml`` (by file stem, the name the operator and the progress files use)."""
+
+    path: Path
+    vehicle: VehicleConfig
+    service: ServiceConfig
+    fields: dict[str, tuple[Path, FieldConfig]]
+
+    @property
+    def state_dir(self) -> Path:
+        """``[service] state_dir``; a relative one is relative to the config directory."""
+        return self.path / self.service.service.state_dir
+
+    def socket_path(self, environ: Mapping[str, str] | None = None) -> Path:
+        """``[service] socket``, else ``$RUNTIME_DIRECTORY/control.sock`` (the first of its
+        directories: systemd joins several with ``:``), else ``/run/avoidd/control.sock``."""
+        if self.service.service.socket:
+            return self.path / self.service.service.socket
+        env = os.environ if environ is None else environ
+        runtime = env.get("RUNTIME_DIRECTORY", "").split(":")[0] or DEFAULT_RUNTIME_DIR
+        return Path(runtime) / "control.sock"
+
+    def permitted_gids(self) -> tuple[int, ...]:
+        """``[service] permitted_groups`` as gids; ConfigError naming the group not found."""
+        gids: list[int] = []
+        problems: list[ConfigProblem] = []
+        for i, name in enumerate(self.service.service.permitted_groups):
+            try:
+                gids.append(grp.getgrnam(name).gr_gid)
+            except KeyError:
+                problems.append(ConfigProblem(f"service.permitted_groups[{i}]",
+                                              f"no such group {name!r} on this machine"))
+        if problems:
+            raise ConfigError(self.path / SERVICE_FILE, problems)
+        return tuple(gids)
+
+
+def load_fields(folder: str | os.PathLike[str]) -> dict[str, tuple[Path, FieldConfig]]:
+    """Every ``*.toml`` of ``folder`` as a field file, by stem; ConfigDirError listing every
+    broken one (a missing folder is one problem)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigDirError([ConfigError(folder, [ConfigProblem(
+            "", "no such directory (the field files go here, one per field)")])])
+    fields: dict[str, tuple[Path, FieldConfig]] = {}
+    errors: list[ConfigError] = []
+    for path in sorted(folder.glob("*.toml")):
+        try:
+            fields[path.stem] = (path, load_field(path))
+        except ConfigError as err:
+            errors.append(err)
+    if errors:
+        raise ConfigDirError(errors)
+    return fields
+
+
+def load_config_dir(folder: str | os.PathLike[str]) -> ConfigDir:
+    """:class:`ConfigDir` of ``folder``; ConfigDirError with every file's problems."""
+    folder = Path(folder)
+    errors: list[ConfigError] = []
+    vehicle: VehicleConfig | None = None
+    service: ServiceConfig | None = None
+    fields: dict[str, tuple[Path, FieldConfig]] = {}
+    try:
+        vehicle = load_vehicle(folder / VEHICLE_FILE)
+    except ConfigError as err:
+        errors.append(err)
+    try:
+        service = load_service(folder / SERVICE_FILE)
+    except ConfigError as err:
+        errors.append(err)
+    try:
+        fields = load_fields(folder / FIELDS_DIR)
+    except ConfigDirError as err:
+        errors.extend(err.errors)
+    if errors:
+        raise ConfigDirError(errors)
+    assert vehicle is not None
+    assert service is not None
+    return ConfigDir(folder, vehicle, service, fields)

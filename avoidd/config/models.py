@@ -639,3 +639,62 @@ def check_field_against_vehicle(field: FieldConfig, vehicle: VehicleConfig) -> l
                                       f"airframe.max_altitude_m ({af.max_altitude_m}), "
                                       f"got {field.spray_altitude_m}"))
     return problems
+
+
+# --------------------------------------------------------------------------------------------
+# Service (avoidd serve)
+# --------------------------------------------------------------------------------------------
+
+
+#: The control socket when neither ``[service] socket`` nor ``$RUNTIME_DIRECTORY`` says.
+DEFAULT_RUNTIME_DIR = "/run/avoidd"
+DEFAULT_STATE_DIR = "/var/lib/avoidd"
+
+
+class ServiceSection(_Section):
+    """``[service]`` of ``avoidd.toml``: how the long-running daemon reaches PX4 and where it
+    keeps its socket and its state (:mod:`avoidd.daemon`)."""
+
+    SECTION: ClassVar[str] = "service"
+
+    connect: Annotated[str, AfterValidator(_check_not_blank)] = Field(
+        description="MAVSDK URL of the flight controller, e.g. serial:///dev/ttyTHS1:921600.")
+    socket: str = Field(
+        "", description="Control socket path; empty: $RUNTIME_DIRECTORY/control.sock, else "
+        f"{DEFAULT_RUNTIME_DIR}/control.sock.")
+    socket_group: str = Field("avoidd", description="Group that owns the socket (mode 0660).")
+    permitted_uids: Annotated[tuple[Annotated[int, Field(ge=0)], ...],
+                              BeforeValidator(_as_tuple)] = Field(
+        (), description="Users allowed the moving commands (start, resume, rtl, land).")
+    permitted_groups: Annotated[tuple[Annotated[str, AfterValidator(_check_not_blank)], ...],
+                                BeforeValidator(_as_tuple)] = Field(
+        ("avoidd",), description="Groups allowed the moving commands, by name.")
+    state_dir: str = Field(DEFAULT_STATE_DIR, description="Progress and metrics per field; "
+                           "a relative path is relative to the config directory.")
+    connect_timeout_s: float = Field(
+        30.0, gt=0, le=600, description="One attempt to find the vehicle and its position.")
+    retry_s: float = Field(
+        5.0, gt=0, le=600, description="Wait between attempts while a device is missing.")
+
+
+class SimulatorSection(_Section):
+    """``[simulator]``: only for flying against a simulator that runs faster than real time
+    (the tests, ``sitl``); a product file has no such table."""
+
+    SECTION: ClassVar[str] = "simulator"
+
+    time_scale: float = Field(
+        1.0, gt=0, le=100, description="Simulated seconds per wall second (SprayRun, sensing).")
+
+
+class ServiceConfig(_Model):
+    """``avoidd.toml``: the service file of ``avoidd serve``."""
+
+    kind: Literal["service"] = Field(description='File type marker; must be "service".')
+    service: ServiceSection = Field(description="The daemon: vehicle link, socket, state.")
+    simulator: SimulatorSection | None = Field(
+        None, description="Simulator-only settings (time scale); absent on a vehicle.")
+
+    @property
+    def time_scale(self) -> float:
+        return 1.0 if self.simulator is None else self.simulator.time_scale

@@ -81,6 +81,8 @@ class FlightMetrics:
     max_row_offset_m: float = 0.0
     #: Each stop for a lost sensor (SprayRun's "blind is not clear").
     blind_holds: list[dict[str, Any]] = field(default_factory=list)
+    #: Each hold for the operator (SprayRun.pause/resume).
+    pauses: list[dict[str, Any]] = field(default_factory=list)
     #: What the sensing side adds (avoidd.service: tracks, detection ranges, latencies).
     perception: dict[str, Any] = field(default_factory=dict)
     #: Called by :meth:`as_dict` first, to bring ``perception`` up to date.
@@ -108,6 +110,7 @@ class FlightMetrics:
             "max_detour_offset_m": _num(max(detour_offsets, default=math.nan)),
             "max_row_offset_m": round(self.max_row_offset_m, 3),
             "blind_holds": list(self.blind_holds),
+            "pauses": list(self.pauses),
             "perception": dict(self.perception),
             "distances": "avoidd's own estimate from the reported global position, metres to "
                          "the obstacle surface; the simulator's status file has the truth",

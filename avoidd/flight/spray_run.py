@@ -12,9 +12,11 @@ States (logged as ``run.state`` with ``state``/``previous``): ``preflight`` (hea
 armable, the vehicle at the route's take-off point, field within the airframe's limits, the
 progress file) → ``arming`` → ``takeoff`` (to the spray altitude; skipped when the vehicle is
 already airborne, e.g. a daemon restarted mid-run) → ``mission`` ⇄ ``avoiding`` → ``landing``
-→ ``done``. Endings other than ``done``: ``held`` (no path, avoidance watchdog, a refused
-command: the vehicle hovers in Hold and the operator takes over), ``stopped`` (cancelled,
-SIGTERM: Hold if airborne), ``link_lost``.
+→ ``done``, with ``blind`` and ``paused`` (held for a sensor or the operator) inside the
+mission. Endings other than ``done``: ``held`` (no path, avoidance watchdog, a refused
+command, ``abort``: the vehicle hovers in Hold and the operator takes over), ``stopped``
+(cancelled, SIGTERM: Hold if airborne), ``link_lost``, ``rtl`` and ``land`` (the operator's
+commands: PX4 returns, or lands where it is).
 
 Choices
 -------
@@ -77,6 +79,16 @@ Choices
   finished first (it flies around obstacles already known); the hold follows at the rejoin.
   Blind at preflight refuses to start. Both durations are of flight time, divided by
   ``time_scale`` against a simulator. Each hold is in the metrics (``blind_holds``).
+* **Operator commands** (``avoidd serve``'s pause, resume, abort, rtl, land; see each method).
+  ``pause`` holds for the operator (state ``paused``) the way a lost sensor does: pump off,
+  PX4 Hold, a detour in progress finished first; ``resume`` goes on at the next item. The
+  three endings are carried to the run by cancelling the route's own task under
+  :meth:`SprayRun.run` (the only way that reaches a detour's setpoint loop at once; run()
+  itself is not cancelled, so nothing is swallowed) and carried out there: ``abort`` →
+  ``held`` ("aborted by the operator"), ``rtl`` → ``rtl`` (PX4 Return), ``land`` → ``land``
+  (PX4 Land here). They never wait for a detour: cutting it stops offboard, which is Hold.
+  Every ending keeps the progress file at the items reached, so a later run with the same
+  file resumes (from the air if the vehicle is still flying).
 * **Shutdown** (cancellation, which the CLI maps SIGTERM/SIGINT to): the pump off and Hold
   if airborne (never left in offboard: the offboard session's exit stops offboard first),
   logged as ``run.shutdown``; ``CancelledError`` is re-raised.
@@ -155,11 +167,22 @@ class RunState(enum.Enum):
     MISSION = "mission"
     AVOIDING = "avoiding"
     BLIND = "blind"
+    PAUSED = "paused"
     LANDING = "landing"
     DONE = "done"
     HELD = "held"
     STOPPED = "stopped"
     LINK_LOST = "link_lost"
+    RTL = "rtl"
+    LAND = "land"
+
+
+#: Where the operator may pause (:meth:`SprayRun.pause`); elsewhere ``abort`` holds.
+PAUSABLE = frozenset({RunState.MISSION, RunState.AVOIDING, RunState.BLIND, RunState.PAUSED})
+#: The endings an operator command gives (:meth:`SprayRun.abort`, ``rtl``, ``land``).
+OPERATOR_ENDINGS = {"abort": "aborted by the operator",
+                    "rtl": "returning to launch: told by the operator (rtl)",
+                    "land": "landing where it is: told by the operator (land)"}
 
 
 class RunError(AvoiddError):
@@ -304,6 +327,13 @@ class SprayRun:
         self._blind_for_operator = False
         self._avoiding: tuple[int, ...] = ()
         self._t0 = time.monotonic()
+        # Operator commands (module docstring, "Operator commands").
+        self._pause_requested = False
+        self._ending: str | None = None   # "abort" | "rtl" | "land", once asked
+        self._ending_started = False
+        self._body: asyncio.Task[str] | None = None  # the route, under run()
+        self._sampler: asyncio.Task[None] | None = None
+        self._flying = False              # inside run(), not yet in its finally
 
     @property
     def state(self) -> RunState:
@@ -326,6 +356,16 @@ class SprayRun:
     def avoiding_obstacles(self) -> tuple[int, ...]:
         """The obstacles (report order) of the manoeuvre in progress, else empty."""
         return self._avoiding
+
+    @property
+    def blind(self) -> str | None:
+        """Why the run cannot see now (the sensing side's last verdict), None when it can."""
+        return self._blind
+
+    @property
+    def pause_requested(self) -> bool:
+        """Paused by the operator, or about to be (after the detour in progress)."""
+        return self._pause_requested
 
     def set_blind(self, reason: str | None, *, for_operator: bool = False) -> None:
         """The sensing side's verdict: ``reason`` why the run cannot see, or None when it can
@@ -368,6 +408,77 @@ class SprayRun:
         log.info("run.obstacle_updated", north=north, east=east, width=width, index=index)
         self._wake.set()
 
+    # -- operator commands (module docstring, "Operator commands") ----------------------------
+
+    def pause(self) -> str:
+        """Hold where it is, pump off, until :meth:`resume` (state ``paused``).
+
+        In ``mission`` and ``blind`` the hold is commanded within one monitor period; during a
+        detour (``avoiding``) the detour is finished first and the vehicle holds at the rejoin,
+        as for a lost sensor: it flies round obstacles already known, and stopping in the middle
+        of it would leave the vehicle off the row beside them. Returns what will happen;
+        :class:`RunError` outside the mission (take-off, landing: use :meth:`abort`).
+        """
+        if self._state not in PAUSABLE or self._ending is not None:
+            msg = (f"cannot pause in {self._state.value}: pause holds only while the route is "
+                   "flown; abort holds at once")
+            raise RunError(msg)
+        if self._pause_requested:
+            return "already paused"
+        self._pause_requested = True
+        log.info("run.pause_requested", state=self._state.value, next_item=self._next)
+        self._wake.set()
+        if self._state is RunState.AVOIDING:
+            return "holding after the detour in progress"
+        return "holding"
+
+    def resume(self) -> str:
+        """Go on after :meth:`pause`: the mission resumes at the next item with the pump as
+        that leg needs it (still blind: the blind hold takes over and resumes once the sensors
+        are back). A pause still waiting for its detour is simply withdrawn."""
+        if not self._pause_requested or self._ending is not None:
+            msg = f"not paused (the run is in {self._state.value})"
+            raise RunError(msg)
+        self._pause_requested = False
+        log.info("run.resume_requested", state=self._state.value, next_item=self._next)
+        self._wake.set()
+        return "resuming the mission" if self._state is RunState.PAUSED else "pause withdrawn"
+
+    def abort(self) -> None:
+        """End the run now, holding (``held``, "aborted by the operator"). Never waits: a
+        detour in progress is cut (offboard stopped, which is PX4 Hold), then Hold and pump
+        off; the progress file keeps the items reached, so ``start --resume`` goes on."""
+        self._request_end("abort")
+
+    def rtl(self) -> None:
+        """End the run and have PX4 return to launch (``rtl``): pump off, offboard stopped if
+        flying a detour, then PX4 Return. PX4 climbs first to ``RTL_RETURN_ALT`` above home
+        when lower (60 m by default, well above the field's poles and trees; a vehicle already
+        higher keeps its altitude), flies straight home, descends to ``RTL_DESCEND_ALT``, lands
+        and disarms (PX4-Autopilot ``src/modules/navigator/rtl_direct.cpp``,
+        ``RtlDirect::_updateRtlState``: CLIMBING → MOVE_TO_LOITER → LOITER_DOWN → LAND). The run
+        does not wait for it: the vehicle is PX4's from here. The progress file is kept."""
+        self._request_end("rtl")
+
+    def land(self) -> None:
+        """End the run and land where the vehicle is (``land``): pump off, offboard stopped if
+        flying a detour, PX4 Land. The progress file is kept for a later ``start --resume``."""
+        self._request_end("land")
+
+    def _request_end(self, action: str) -> None:
+        if not self._flying or self._body is None or self._body.done():
+            msg = f"the run is not flying (state {self._state.value})"
+            raise RunError(msg)
+        if self._ending_started:
+            msg = f"the run is already ending ({self._ending})"
+            raise RunError(msg)
+        self._ending = action
+        log.warning("run.operator_command", command=action, state=self._state.value,
+                    next_item=self._next)
+        # Cancelling the route task reaches it wherever it waits, a detour's setpoint loop
+        # included; run() then carries the ending out (_fly_until_operator).
+        self._body.cancel()
+
     def warning_distance(self, speed_mps: float) -> float:
         """The braking point: the distance to the obstacle's surface at which a stop must be
         commanded so that the vehicle comes to rest outside the planner's inflated obstacle
@@ -398,21 +509,12 @@ class SprayRun:
         """Fly the run to its end; see the module docstring for the states and endings."""
         t0 = self._t0 = time.monotonic()
         reason = ""
-        sampler: asyncio.Task[None] | None = None
+        self._flying = True
         log.info("run.state", state=self._state.value, previous=None,
                  field=self._route.field_name, rows=len(self._route.rows),
                  items=len(self._route.items))
         try:
-            await self._preflight()
-            sampler = asyncio.create_task(self._sample(), name="run:sampler")
-            await self._start()
-            reason = await self._fly_mission()
-            if self._state is RunState.MISSION:
-                self._enter(RunState.LANDING)
-                await self._v.land(wait=True, wait_disarmed=True, timeout=LAND_TIMEOUT_S)
-                await self._save_progress()
-                self._enter(RunState.DONE, rows_completed=len(self._rows_done()))
-                reason = "all rows sprayed, landed"
+            reason = await self._fly_until_operator()
         except asyncio.CancelledError:
             await self._safe_stop("cancelled")
             reason = "cancelled"
@@ -432,6 +534,8 @@ class SprayRun:
                 self._enter(RunState.STOPPED, reason=reason)
             raise
         finally:
+            self._flying = False
+            sampler = self._sampler
             if sampler is not None:
                 sampler.cancel()
                 await asyncio.wait({sampler})
@@ -447,6 +551,38 @@ class SprayRun:
                 log.info("run.metrics_written", path=str(self._metrics_path))
         return RunResult(self._state, reason, self._rows_done(), list(self.metrics.detours),
                          self.metrics.as_dict())
+
+    async def _fly_until_operator(self) -> str:
+        """The route (:meth:`_fly_route`) in a task of its own, which only an operator ending
+        cancels (:meth:`_request_end`): then that ending is carried out here. A cancellation
+        of run() itself (shutdown) cancels the route task, waits for it (a detour's offboard
+        session stops offboard on its way out) and propagates."""
+        body = asyncio.create_task(self._fly_route(), name="run:route")
+        self._body = body
+        try:
+            await asyncio.wait({body})
+        except asyncio.CancelledError:
+            body.cancel()
+            await asyncio.wait({body})
+            raise
+        if body.cancelled():
+            assert self._ending is not None
+            self._ending_started = True
+            return await self._end_for_operator(self._ending)
+        return body.result()
+
+    async def _fly_route(self) -> str:
+        await self._preflight()
+        self._sampler = asyncio.create_task(self._sample(), name="run:sampler")
+        await self._start()
+        reason = await self._fly_mission()
+        if self._state is RunState.MISSION:
+            self._enter(RunState.LANDING)
+            await self._v.land(wait=True, wait_disarmed=True, timeout=LAND_TIMEOUT_S)
+            await self._save_progress()
+            self._enter(RunState.DONE, rows_completed=len(self._rows_done()))
+            reason = "all rows sprayed, landed"
+        return reason
 
     async def _preflight(self) -> None:
         s = self._v.state
@@ -563,6 +699,9 @@ class SprayRun:
                 if s.mission.finished:
                     log.info("run.mission_finished", rows_completed=len(self._rows_done()))
                     return "mission finished"
+            if self._pause_requested:
+                await self._hold_paused()
+                continue
             if self._blind is not None:
                 ended = await self._hold_blind()
                 if ended is not None:
@@ -610,6 +749,12 @@ class SprayRun:
                 record["blind_s"] = round((now - started) * self._time_scale, 3)
                 self._enter(RunState.HELD, reason=why, action="holding; operator takes over")
                 return why
+            if self._pause_requested:
+                # The operator's pause takes the hold over (the vehicle is holding already);
+                # after resume() the blind hold follows if the sensors are still out.
+                record["blind_s"] = round((now - started) * self._time_scale, 3)
+                record["outcome"] = "paused"
+                return None
             if self._blind is None:
                 clear_since = now if clear_since is None else clear_since
                 if now - clear_since >= settle:
@@ -625,6 +770,71 @@ class SprayRun:
         await self._resume_mission_at(self._next, from_restart=False)
         self._enter(RunState.MISSION, next_item=self._next, after="blind")
         return None
+
+    async def _hold_paused(self) -> None:
+        """Hold for the operator until :meth:`resume`; the mission resumes at the next item
+        (unless blind: the loop's blind hold follows, and resumes once the sensors are back)."""
+        loop = asyncio.get_running_loop()
+        started = loop.time()
+        self._enter(RunState.PAUSED, reason="paused by the operator", action="hold, pump off",
+                    next_item=self._next)
+        await self._hold_and_pump_off()
+        while self._pause_requested:
+            if not self._v.state.connected:
+                msg = "MAVSDK reports the vehicle disconnected"
+                raise LinkLostError(msg)
+            self._wake.clear()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await wait_for(self._wake.wait(), MONITOR_PERIOD_S)
+        paused_s = round((loop.time() - started) * self._time_scale, 3)
+        self.metrics.pauses.append({"t_s": round(started - self._t0, 3), "paused_s": paused_s,
+                                    "next_item": self._next})
+        if self._blind is not None:
+            log.info("run.operator_resume", paused_s=paused_s, item=self._next,
+                     then=f"blind hold: {self._blind}")
+            return
+        log.info("run.operator_resume", paused_s=paused_s, item=self._next)
+        await self._resume_mission_at(self._next, from_restart=False)
+        self._enter(RunState.MISSION, next_item=self._next, after="pause")
+
+    async def _end_for_operator(self, action: str) -> str:
+        """Carry out ``abort`` / ``rtl`` / ``land`` (module docstring); returns the reason.
+        Never raises a FlightError: a refused Return or Land falls back to Hold."""
+        reason = OPERATOR_ENDINGS[action]
+        s = self._v.state
+        ending = {"abort": RunState.HELD, "rtl": RunState.RTL, "land": RunState.LAND}[action]
+        if not s.connected:
+            self._enter(RunState.LINK_LOST, reason=reason,
+                        action="none: link lost, PX4 failsafes take over")
+            return f"{reason}; link lost"
+        if not s.in_air:
+            self._enter(RunState.STOPPED, reason=reason, action="none: on the ground")
+            return f"{reason} (on the ground)"
+        done = {"abort": "hold, pump off", "rtl": "pump off, PX4 Return",
+                "land": "pump off, PX4 Land"}[action]
+        try:
+            if action == "abort":
+                await wait_for(self._hold_and_pump_off(), SHUTDOWN_TIMEOUT_S)
+            else:
+                await wait_for(self._leave_offboard_pump_off(), SHUTDOWN_TIMEOUT_S)
+                if action == "rtl":
+                    await self._v.return_to_launch()
+                else:
+                    await self._v.land(wait=False)
+        except (FlightError, asyncio.TimeoutError) as err:
+            log.error("run.operator_command_failed", command=action, error=str(err))
+            ending, done = RunState.HELD, f"{action} failed ({err}); hold"
+            reason = f"{reason}; {action} failed, holding"
+            with contextlib.suppress(FlightError, asyncio.TimeoutError):
+                await wait_for(self._hold_and_pump_off(), SHUTDOWN_TIMEOUT_S)
+        self._enter(ending, reason=reason, action=done, next_item=self._next,
+                    rows_completed=self._rows_done())
+        return reason
+
+    async def _leave_offboard_pump_off(self) -> None:
+        if self._v.state.flight_mode is FlightMode.OFFBOARD:
+            await self._v.stop_offboard()  # MAVSDK commands Hold and stops its resend
+        await self._v.set_actuator(PUMP_ACTUATOR, PUMP_OFF)
 
     async def _note_progress(self, k: int, *, passed: bool = False) -> None:
         """Items before ``k`` are done (reached, or ``passed`` by a detour); save progress."""
