@@ -64,6 +64,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -84,6 +85,7 @@ from avoidd.perception.pose_history import PoseHistory, pose_from_state
 from avoidd.perception.projection import Extrinsics
 from avoidd.perception.timesync import FusionParams
 from avoidd.perception.tracker import Confirmed, Reacquired, Rejected, Stale, Tracker, Updated
+from avoidd.planning.coverage import Route
 from avoidd.planning.geo import LocalFrame
 from avoidd.sensors.camera import Camera
 from avoidd.sensors.radar import FieldOfView, RadarReader
@@ -465,22 +467,39 @@ async def fly_field(vehicle_cfg: VehicleConfig, field_cfg: FieldConfig, url: str
     async with Sensing(vehicle_cfg) as sensing, \
             Vehicle.connect(url, timeout=connect_timeout_s) as vehicle:
         await sensing.wait_delivering()
-        perception: Perception | None = None
-
-        async def hook(index: int, target: PositionNed) -> None:
-            if perception is not None:
-                await perception.before_setpoint(index, target)
-
-        def started(obstacles: tuple[int, ...], start: str) -> None:
-            if perception is not None:
-                perception.on_avoid_start(obstacles, start)
-
-        run = SprayRun(vehicle, route, vehicle_cfg, field_cfg=field_cfg, progress_path=progress,
-                       metrics_path=metrics, fresh=fresh, time_scale=time_scale,
-                       before_setpoint=hook, on_avoid_start=started)
-        perception = Perception(sensing, vehicle, run, vehicle_cfg, time_scale=time_scale)
+        run, perception = new_run(sensing, vehicle, route, vehicle_cfg, field_cfg=field_cfg,
+                                  progress=progress, metrics=metrics, fresh=fresh,
+                                  time_scale=time_scale)
         async with perception:
             return await run.run()
+
+
+def new_run(sensing: Sensing, vehicle: Vehicle, route: Route, vehicle_cfg: VehicleConfig, *,
+            field_cfg: FieldConfig, progress: Path | None = None, metrics: Path | None = None,
+            fresh: bool = False, time_scale: float = 1.0,
+            on_avoid_start: Callable[[tuple[int, ...], str], None] | None = None,
+            ) -> tuple[SprayRun, Perception]:
+    """One :class:`SprayRun` and the :class:`Perception` that feeds it, wired together (the
+    manoeuvre and setpoint hooks for the latency metrics); ``on_avoid_start`` is called too
+    (``avoidd serve`` keeps the detour's start for its status). Start the perception (``async
+    with``) around ``run.run()``."""
+    perception: Perception | None = None
+
+    async def hook(index: int, target: PositionNed) -> None:
+        if perception is not None:
+            await perception.before_setpoint(index, target)
+
+    def started(obstacles: tuple[int, ...], start: str) -> None:
+        if perception is not None:
+            perception.on_avoid_start(obstacles, start)
+        if on_avoid_start is not None:
+            on_avoid_start(obstacles, start)
+
+    run = SprayRun(vehicle, route, vehicle_cfg, field_cfg=field_cfg, progress_path=progress,
+                   metrics_path=metrics, fresh=fresh, time_scale=time_scale,
+                   before_setpoint=hook, on_avoid_start=started)
+    perception = Perception(sensing, vehicle, run, vehicle_cfg, time_scale=time_scale)
+    return run, perception
 
 
 __all__ = [
@@ -494,5 +513,6 @@ __all__ = [
     "SensorsSilentError",
     "Verdict",
     "fly_field",
+    "new_run",
     "radar_fov",
 ]

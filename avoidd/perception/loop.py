@@ -172,6 +172,11 @@ class FusionLoop:
             self._closing.set()
 
     @property
+    def running(self) -> bool:
+        """Both tasks (radar feed, processing) alive: the loop is not dead, whatever it sees."""
+        return self._tasks.running == 2
+
+    @property
     def healthy(self) -> bool:
         """Both tasks running, the camera delivering, and the last decision not starved of radar."""
         if self._tasks.running != 2 or not self._camera_ok:
