@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import pytest_asyncio
 
 from avoidd.bench.flight import place, strip_field
 from avoidd.config import FieldConfig, load_config_dir, load_vehicle
@@ -106,7 +107,7 @@ class Collector:
         assert not self._sub.overflowed
 
 
-@pytest.fixture
+@pytest_asyncio.fixture
 async def ready_daemon(tmp_path: Path) -> AsyncIterator[tuple[Daemon, SimVehicle, Collector]]:
     """A ready daemon on the world (nothing in the way) with the strip as field ``strip``."""
     with world_sim(tmp_path, speed_factor=SPEED, seed=5, home=(*HOME, 20.0)) as (sim, vf):
@@ -299,7 +300,7 @@ class TestDaemonFlights:
         assert reply["action"] == "holding"
         state = await sim.wait_for_async(lambda s: s["nav_state"] == "AUTO_LOITER", 2.0, "hold")
         assert state["landed_state"] == "IN_AIR"
-        await asyncio.sleep(1.5)  # 4.5 s simulated: braked to a stop
+        await asyncio.sleep(2.5)  # 7.5 s simulated: braked to a stop (PX4's slow tail)
         first = sim.state()["position_ned"]
         await asyncio.sleep(1.0)
         later = sim.state()
