@@ -632,11 +632,10 @@ class Daemon:
                                f"{self._run_note()}")
 
     def subscribe(self) -> Subscription:
-        """A new subscriber; its first line is a status snapshot (the server sends the reply
-        with :meth:`status`; a snapshot is queued as well so a bare bus reader has one)."""
-        sub = self.bus.subscribe()
-        sub.put({"type": "status", "t": time.time(), "status": dict(self.status_now())})
-        return sub
+        """A new subscriber of :attr:`bus` (the server replies with :meth:`status` first; the
+        next snapshot follows within 1 / STATUS_RATE_HZ)."""
+        self._watch.dirty = True
+        return self.bus.subscribe()
 
     # -- fields and progress --------------------------------------------------------------------
 
@@ -697,6 +696,9 @@ class Daemon:
         return out
 
     def _progress_of(self, entry: FieldEntry) -> Any:
+        a = self._active
+        if a is not None and a.in_progress and a.entry.stem == entry.stem:
+            return "running"
         if entry.progress_error:
             return {"error": entry.progress_error}
         p = entry.progress
@@ -804,6 +806,10 @@ class Daemon:
             reason=reason)
 
     async def fields(self) -> list[dict[str, Any]]:
+        """Each field file: ``name`` (the file stem, what ``start`` takes), ``field_name``,
+        ``file``, ``rows``, ``area_m2``, ``route_error``, and ``progress``: None, ``"done"``,
+        ``"running"``, an :class:`~avoidd.control.api.InterruptedRun`, or ``{"error": ...}``
+        for an unreadable progress file."""
         out: list[dict[str, Any]] = []
         for stem, e in sorted(self._fields.items()):
             out.append({"name": stem, "field_name": e.config.name, "file": str(e.path),
@@ -982,6 +988,11 @@ class Daemon:
                 a.result = await a.run.run()
         except AvoiddError as err:
             a.error = str(err)
+        except Exception as err:
+            # A bug. The run has put an airborne vehicle in Hold (SprayRun.run); the daemon
+            # goes on, and the watchdog keeps being fed: a restart would not fix the bug.
+            log.exception("daemon.run_failed", field=a.entry.stem, error=repr(err))
+            a.error = f"internal error: {err!r}"
         finally:
             await self._refresh_progress(a.entry.stem)
             log.info("daemon.run_ended", field=a.entry.stem, state=a.run.state.value,

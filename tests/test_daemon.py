@@ -244,6 +244,41 @@ class TestDaemonFlights:
                 assert refused.value.code is ErrorCode.REFUSED
                 assert "starting" in refused.value.message
 
+    async def test_radar_unplugged_degrades_and_recovers(self, tmp_path: Path) -> None:
+        """The world's radar unplugged while idle: degraded (the problem says radar lost, start
+        refused), logged and published; plugged back: ready again. The daemon never exits."""
+        from sitl.closed_loop import avoidd_vehicle
+        from sitl.vehicle.harness import WorldArgs
+
+        base = ROOT / "configs" / "vehicle.toml"
+        scene = tmp_path / "scene.toml"
+        scene.write_text('kind = "scene"\nname = "empty"\n[[pole]]\nname = "far"\n'
+                         "north_m = 200.0\neast_m = 0.0\n", encoding="utf-8")
+        world = WorldArgs(vehicle=base, scene=scene, radar_outages=((24.0, 34.0),))
+        with SimVehicle(world=world, speed_factor=SPEED, seed=5, home=(*HOME, 20.0)) as sim:
+            vf = tmp_path / "vehicle.toml"
+            vf.write_text(to_toml(avoidd_vehicle(load_vehicle(base), sim.world())),
+                          encoding="utf-8")
+            etc = write_config_dir(tmp_path, vf, sim.url, {"strip": STRIP})
+            daemon = Daemon(load_config_dir(etc))
+            events = Collector(daemon)
+            async with daemon:
+                await daemon.wait_up()
+                assert sim.state()["t_sim"] < 24.0, "too slow to start before the outage"
+                await wait_until(lambda: daemon.phase() is Phase.DEGRADED, 20.0, "degraded")
+                status = await daemon.status()
+                assert any(p.startswith("radar lost") for p in status["problems"]), status
+                assert status["sensors"]["radar_ok"] is False
+                with pytest.raises(CommandError) as refused:
+                    await daemon.start("strip", "auto")
+                assert "radar" in refused.value.message
+                await wait_until(lambda: daemon.phase() is Phase.READY, 20.0, "ready again")
+            await events.aclose()
+            names = events.names()
+            assert "daemon.sensor_lost" in names
+            assert "daemon.degraded" in names
+            assert names.index("daemon.sensor_back") > names.index("daemon.sensor_lost")
+
     async def test_start_flies_to_completion(
             self, ready_daemon: tuple[Daemon, SimVehicle, Collector]) -> None:
         """Start order logged; check; start → the run flies, a second start is refused (busy),
