@@ -60,18 +60,19 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 async def serve(configs: ConfigDir, *, permitted_gids: tuple[int, ...] = (),
-                notify: Notify | None = None,
+                notify: Notify | None = None, heartbeat: Callable[[], None] | None = None,
                 beside: Sequence[Callable[[Daemon], Coroutine[Any, Any, None]]] = ()) -> int:
     """Run the daemon until SIGTERM/SIGINT; SIGHUP reloads the fields. Returns the exit status.
 
-    ``beside``: coroutines run with the daemon, cancelled and awaited before it closes (a
-    test harness that starts a run; the control server fits here too)."""
+    ``notify`` and ``heartbeat``: see :class:`~avoidd.daemon.Daemon` (systemd's notify socket
+    and the watchdog pinger plug in here). ``beside``: coroutines run with the daemon,
+    cancelled and awaited before it closes (a test harness that starts a run)."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     reloads: set[asyncio.Task[bool]] = set()
     extras = TaskOwner("serve")
 
-    async with Daemon(configs, notify=notify) as daemon:
+    async with Daemon(configs, notify=notify, heartbeat=heartbeat) as daemon:
         for i, job in enumerate(beside):
             extras.spawn(job(daemon), f"beside-{i}")
 
