@@ -4,6 +4,7 @@
 
     AvoiddError                 every error avoidd raises on purpose
     ├── ConfigError             a config file is unreadable or invalid (file + every problem)
+    ├── ConfigDirError          the files of a config directory (every ConfigError in it)
     ├── FieldImportError        a GCS file (.plan, KML, KMZ) cannot become a field (file + where)
     ├── MapFormatError          a grid-map file (MovingAI .map/.scen) is malformed (file + line)
     ├── NoPathError             no safe path: goal unreachable (start, goal, expanded, reason)
@@ -67,6 +68,15 @@ class FieldImportError(AvoiddError):
         """One ``FILE: WHERE: REASON`` line per problem (``FILE: REASON`` for the whole file)."""
         return [f"{self.path}: {p.key}: {p.reason}" if p.key else f"{self.path}: {p.reason}"
                 for p in self.problems]
+
+
+class ConfigDirError(AvoiddError):
+    """A config directory (``avoidd serve --config-dir``) could not be used: every file's
+    :class:`ConfigError`, in the order the files were read."""
+
+    def __init__(self, errors: list[ConfigError]) -> None:
+        self.errors = list(errors)
+        super().__init__("\n".join(str(e) for e in self.errors))
 
 
 class MapFormatError(AvoiddError):

@@ -214,10 +214,12 @@ class TestDetourConflict:
         # The turning point farthest from the row: an obstacle there is on the path.
         apex = max(d.waypoints_ne, key=lambda p: abs(p[0]))
         kind, index, metres = self._conflict(d, [pole, Circle(apex[0], apex[1], 0.2)])
-        assert (kind, index) == ("path", 1) and metres == 0.0
+        assert (kind, index) == ("path", 1)
+        assert metres == 0.0
         # The pole turns out 2 m wide (the plan assumed 0.2 m): the path is now too close.
         kind, index, metres = self._conflict(d, [Circle(0.0, 24.0, 1.0)])
-        assert (kind, index) == ("path", 0) and metres < INFLATE
+        assert (kind, index) == ("path", 0)
+        assert metres < INFLATE
 
     def test_only_the_rest_of_the_path_counts(self) -> None:
         """An obstacle beside a part already flown is behind the vehicle."""

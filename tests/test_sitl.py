@@ -204,8 +204,10 @@ class TestFlight:
             ap.step(STEP)
             if ap.nav_state is NavState.AUTO_LOITER and not events:
                 events.append(f"loiter at {-ap.body.pos[2]:.2f} m, landed={ap.landed}")
-        assert events and "landed=False" in events[0]
-        assert ap.armed and not ap.landed
+        assert events
+        assert "landed=False" in events[0]
+        assert ap.armed
+        assert not ap.landed
         assert -ap.body.pos[2] == pytest.approx(1.0, abs=0.3)
 
     def test_hold_wobbles_about_half_a_metre(self) -> None:

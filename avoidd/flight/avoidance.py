@@ -508,22 +508,22 @@ class AvoidanceExecutor:
         never by coming within a radius of a turning point. No progress for
         :data:`STALL_TIMEOUT_S` (a wind it cannot beat, an estimator fault) → FlightError.
 
-        **Replanning.** Each time the obstacles change (the caller's list: one confirmed, one
-        refined) the rest of the path is checked (:func:`~avoidd.planning.detour.
-        detour_conflict`): within :attr:`safety_radius_m` + half the tracking allowance of an
-        obstacle surface, or an obstacle on the row less than ``clear_past_rejoin_m`` past the
-        rejoin point (a second obstacle just behind the first, confirmed only once the
-        vehicle came within radar reach of it: rejoining there would meet it inside its
+        **Replanning.** Each time the obstacles change (the caller's list: one confirmed,
+        one refined) the rest of the path is checked (:func:`~avoidd.planning.detour.
+        detour_conflict`): within :attr:`safety_radius_m` + half the tracking allowance of
+        an obstacle surface, or an obstacle on the row less than ``clear_past_rejoin_m``
+        past the rejoin point (a second obstacle just behind the first, confirmed only once
+        the vehicle came within radar reach of it: rejoining there would meet it inside its
         braking distance). Then a new detour around every known obstacle is planned from a
-        splice point on the old path a stopping distance ahead (:meth:`_splice`), in a worker
-        thread while the setpoints go on; the old path to the splice point and the new plan
-        from it become the path flown. No new path yet (typically: the far side of an obstacle just confirmed at the
-        radar's reach lies beyond the planning grid) → the old path goes on and the plan is
-        tried again every :data:`DEFER_STEP_M` of progress; :class:`_MustBrake` ends the
-        offboard flight (PX4 Hold brakes, the caller plans from the stop) only when waiting
-        is not safe: the path itself passes inside the safety radius (or does so before the
-        splice point, where no new plan can take over), or the rejoin point is
-        reached with the conflict open and a path conflict or less than
+        splice point on the old path a stopping distance ahead (:meth:`_splice`), in a
+        worker thread while the setpoints go on; the old path to the splice point and the
+        new plan from it become the path flown. No new path yet (typically: the far side of
+        an obstacle just confirmed at the radar's reach lies beyond the planning grid) → the
+        old path goes on and the plan is tried again every :data:`DEFER_STEP_M` of progress;
+        :class:`_MustBrake` ends the offboard flight (PX4 Hold brakes, the caller plans from
+        the stop) only when waiting is not safe: the path itself passes inside the safety
+        radius (or does so before the splice point, where no new plan can take over), or the
+        rejoin point is reached with the conflict open and a path conflict or less than
         ``brake_past_rejoin_m`` (the braking point) of room past it. With more room the
         mission resumes and its own trigger takes the next obstacle from motion.
         """
