@@ -64,6 +64,7 @@ class ClosedLoop:
     camera: bool = True
     timeout_s: float = 600.0
     avoidd_args: Sequence[str] = ()
+    log_level: str = "info"
 
 
 @dataclass
@@ -136,7 +137,7 @@ def fly(spec: ClosedLoop) -> Outcome:
         vehicle_path, field_path = write_configs(spec, sim.world())
         metrics_path = spec.workdir / "metrics.json"
         log_path = spec.workdir / "avoidd.log"
-        cmd = [sys.executable, "-m", "avoidd", "--log-level", "info", "run",
+        cmd = [sys.executable, "-m", "avoidd", "--log-level", spec.log_level, "run",
                "--vehicle", str(vehicle_path), "--field", str(field_path),
                "--connect", sim.url, "--metrics", str(metrics_path),
                "--time-scale", str(spec.speed_factor), *spec.avoidd_args]
