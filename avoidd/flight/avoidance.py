@@ -521,8 +521,8 @@ class AvoidanceExecutor:
         an obstacle just confirmed at the radar's reach lies beyond the planning grid) → the
         old path goes on and the plan is tried again every :data:`DEFER_STEP_M` of progress;
         :class:`_MustBrake` ends the offboard flight (PX4 Hold brakes, the caller plans from
-        the stop) only when waiting is not safe: the path itself passes inside the safety
-        radius (or does so before the splice point, where no new plan can take over), or the
+        the stop) only when waiting is not safe: the path passes inside the safety radius of
+        an obstacle before the splice point (no new plan could take over in time), or the
         rejoin point is reached with the conflict open and a path conflict or less than
         ``brake_past_rejoin_m`` (the braking point) of room past it. With more room the
         mission resumes and its own trigger takes the next obstacle from motion.
@@ -554,9 +554,9 @@ class AvoidanceExecutor:
                     if replanned is not None:
                         path, conflict, retry_at = replanned, None, math.inf
                     else:
+                        # Planned again closer; a conflict that comes within the stopping
+                        # distance first makes _splice refuse, and the vehicle brakes.
                         retry_at = path.tracker.progress_m + DEFER_STEP_M
-                        if conflict[0] == "path" and conflict[2] < self.safety_radius_m:
-                            raise _MustBrake(self._brake_reason(conflict, "no new path"))
                 changed = tuple(fly.obstacles) != seen
                 if pending is None and ne is not None and (
                         changed or (conflict is not None
