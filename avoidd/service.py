@@ -53,7 +53,8 @@ or all of it in one call, :func:`fly_field`.
   and the range of the confirming detection), the final estimate and its width source, hits;
   per manoeuvre the latency, wall time from the newest detection of the obstacles it avoids
   (the receipt of its camera frame, within 17 ms of the paired radar frame; a radar-only
-  detection's radar frame): ``sense_to_command_s`` until the detour is planned and its first
+  detection's radar frame), or from the run's decision when none was in view then
+  (``basis``, :meth:`Perception.on_avoid_start`): ``sense_to_command_s`` until the detour is planned and its first
   command goes out, ``sense_to_setpoint_s`` until offboard runs on the first setpoint (from
   motion; for a stop-first manoeuvre the stop command is the avoidance command and there is
   no setpoint yet, None); the sensor events; the loop's and the tracker's counters.
@@ -94,6 +95,9 @@ log = structlog.get_logger()
 
 #: How often the health task judges the sensors and ages the tracks, wall seconds.
 HEALTH_PERIOD_S = 0.02
+#: A detection this much older than the run's decision to avoid did not trigger it, wall s
+#: (three camera periods at 30 fps: the obstacle was in view when the decision was taken).
+IN_VIEW_S = 0.1
 #: How long the first radar frame and camera frame may take at start, wall seconds.
 DELIVERING_TIMEOUT_S = 15.0
 
@@ -321,10 +325,22 @@ class Perception:
         self._run.set_blind(f"perception failed: {exc!r}")
 
     def on_avoid_start(self, obstacles: tuple[int, ...], start: str) -> None:
-        """The run's manoeuvre hook: planned, about to command (the stop, or offboard)."""
+        """The run's manoeuvre hook: planned, about to command (the stop, or offboard).
+
+        The latency runs from the detection that made the run act: the newest detection of
+        the manoeuvre's obstacles when it is at most :data:`IN_VIEW_S` older than the run's
+        decision (the obstacle in view: that frame put it inside the planning horizon), else
+        from the decision itself (``basis = "map"``: an obstacle confirmed earlier and out of
+        the sensors' view now — on the next row, say — which the vehicle's own motion brought
+        inside the horizon; measuring from its last sighting, seconds ago, is no latency)."""
         seen = [self._last_seen[i] for i in obstacles if i in self._last_seen]
-        self._seen_t = max(seen) if seen else None
-        self._pending = {"start": start, "obstacles": list(obstacles),
+        newest = max(seen) if seen else None
+        decided = self._run.trigger_time
+        basis = "detection"
+        if decided is not None and (newest is None or decided - newest > IN_VIEW_S):
+            newest, basis = decided, "map"
+        self._seen_t = newest
+        self._pending = {"start": start, "obstacles": list(obstacles), "basis": basis,
                          "sense_to_command_s": self._since_seen()}
         if start == "stop":  # the first avoidance command is the stop itself
             self._close_latency(None)

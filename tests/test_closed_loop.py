@@ -93,6 +93,10 @@ def test_obstacles_found_by_the_sensors_and_avoided(clean: Assessment) -> None:
     latencies = o.metrics["perception"]["latencies"]
     assert latencies
     assert all(x["sense_to_setpoint_s"] is not None for x in latencies)
+    # Row 0's detour was set off by what the sensors saw then; a later one may be set off by
+    # the vehicle's motion towards an obstacle mapped earlier and out of view.
+    assert latencies[0]["basis"] == "detection"
+    assert {x["basis"] for x in latencies} <= {"detection", "map"}
 
 
 def test_camera_lost_the_run_goes_on_radar_only(faulted: Assessment) -> None:

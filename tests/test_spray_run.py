@@ -244,13 +244,19 @@ class TestSprayRun:
             assert states[3:7] == ["mission", "avoiding", "mission", "landing"]
             modes = [e["mode"] for e in sim_ob.events("mode")]
             assert "OFFBOARD" in modes
-            # The pump was off during the detour and on again on the row afterwards.
+            # The pump goes off right after the first offboard setpoint (from motion every
+            # millisecond before the turn counts; the pump's round trip comes after it), stays
+            # off through the detour and is on again on the row afterwards.
             pump = [(e["t"], e["values"][0]) for e in sim_ob.events("actuators")]
             t_off = next(e["t"] for e in sim_ob.events("mode") if e["mode"] == "OFFBOARD")
-            before = [p for t, p in pump if t <= t_off]
-            after = [p for t, p in pump if t > t_off]
-            assert before[-1] == PUMP_OFF
-            assert PUMP_ON in after
+            t_rejoin = next(e["t"] for e in sim_ob.events("mode")
+                            if e["mode"] == "AUTO_MISSION" and e["t"] > t_off)
+            t_pump_off = next(t for t, p in pump if t >= t_off - 0.1 and p == PUMP_OFF)
+            # One MAVSDK round trip: tens of wall milliseconds, ×10 in simulated time.
+            assert t_pump_off - t_off < 1.0
+            # The rejoin turns the pump on, then the mission on (one round trip apart).
+            assert all(p == PUMP_OFF for t, p in pump if t_pump_off <= t < t_rejoin - 1.0)
+            assert PUMP_ON in [p for t, p in pump if t >= t_rejoin - 1.0]
             reached = _reached_waypoints(sim_ob, run._plan.waypoint_seq if run._plan else ())
             # Back on the row: its remaining items, and its end, reached after the detour.
             t_back = next(e["t"] for e in reversed(sim_ob.events("mode"))

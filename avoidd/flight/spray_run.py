@@ -310,6 +310,7 @@ class SprayRun:
         self._from_motion = avoid_from_motion
         self._on_avoid_start = on_avoid_start
         self._trigger: dict[str, float] = {}
+        self._trigger_t: float | None = None
         self._retry_ahead_m = math.inf
         self._state = RunState.PREFLIGHT
         self._fingerprint = route_fingerprint(route)
@@ -351,6 +352,12 @@ class SprayRun:
     @property
     def route(self) -> Route:
         return self._route
+
+    @property
+    def trigger_time(self) -> float | None:
+        """``time.monotonic()`` when the latest manoeuvre was decided (obstacles found inside
+        the planning horizon), None before the first."""
+        return self._trigger_t
 
     @property
     def avoiding_obstacles(self) -> tuple[int, ...]:
@@ -918,6 +925,7 @@ class SprayRun:
                          horizon_m=round(horizon, 2), speed_mps=round(speed, 2))
         if not hits:
             return None
+        self._trigger_t = time.monotonic()
         self._trigger = {"surface_ahead_m": round(nearest, 3), "warning_m": round(warning, 3),
                          "horizon_m": round(horizon, 3), "speed_mps": round(speed, 3)}
         return (row_index, hits, late)
