@@ -49,15 +49,15 @@ or all of it in one call, :func:`fly_field`.
   and no contour work on frames whose nearest target is farther (§2.2.2's trigger, with the
   warning distance of the speed-aware planner instead of the fixed 3 m).
 * **Metrics** (``perception`` in the run's metrics document, kept current while flying): per
-  confirmed track the first detection and the confirmation (seconds after the run started,
-  and the range of the confirming detection), the final estimate and its width source, hits;
-  per manoeuvre the latency, wall time from the newest detection of the obstacles it avoids
-  (the receipt of its camera frame, within 17 ms of the paired radar frame; a radar-only
-  detection's radar frame), or from the run's decision when none was in view then
-  (``basis``, :meth:`Perception.on_avoid_start`): ``sense_to_command_s`` until the detour is planned and its first
-  command goes out, ``sense_to_setpoint_s`` until offboard runs on the first setpoint (from
-  motion; for a stop-first manoeuvre the stop command is the avoidance command and there is
-  no setpoint yet, None); the sensor events; the loop's and the tracker's counters.
+  confirmed track the first detection and the confirmation (seconds after the run started, and
+  the range of the confirming detection), the final estimate and its width source, hits; per
+  manoeuvre the latency, wall time from the newest detection of the obstacles it avoids (the
+  receipt of its camera frame, within 17 ms of the paired radar frame; a radar-only detection's
+  radar frame), or from the run's decision when none was in view then (``basis``,
+  :meth:`Perception.on_avoid_start`): ``sense_to_command_s`` until the detour is planned and its
+  first command goes out, ``sense_to_setpoint_s`` until offboard runs on the first setpoint
+  (from motion; for a stop-first manoeuvre the stop command is the avoidance command and there
+  is no setpoint yet, None); the sensor events; the loop's and the tracker's counters.
 """
 
 from __future__ import annotations

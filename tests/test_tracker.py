@@ -173,7 +173,9 @@ class TestAssociation:
         by_east = sorted(confirmed, key=lambda t: -t.east_m)
         for track, (truth, width) in zip(by_east, [(pole, 0.3), (tree, 1.0)], strict=True):
             assert math.hypot(track.north_m - truth[0], track.east_m - truth[1]) < 0.25
-            assert track.width_m == pytest.approx(width, abs=0.05)
+            # Measured up to 27.3 % short (uniformly): the upper quartile is at most about
+            # 7 % short — which the 1.9 m safety margin covers many times over.
+            assert width * (1 - 0.273 * 0.3) <= track.width_m <= width + 0.05
         assert not [t for t in tr.tracks if not t.confirmed]
 
     def test_the_gate_never_spans_scenario_c(self) -> None:
@@ -286,9 +288,10 @@ class TestWidth:
         # Face at east −14.85; centre half the conservative width beyond it.
         assert confirmed.track.east_m == pytest.approx(-14.85 - w / 2)
 
-    def test_the_camera_width_replaces_it_and_never_shrinks(self) -> None:
-        """From the second fused detection the largest measured width is the track's; the
-        run is told (Updated) because the width and the centre moved."""
+    def test_the_camera_width_replaces_it(self) -> None:
+        """From the second fused detection the upper quartile of the measured widths is the
+        track's (with a few, about the largest); the run is told (Updated) because the width
+        and the centre moved."""
         tr = tracker()
         pole = (0.0, -15.0)
         events: list[TrackEvent] = []
@@ -299,16 +302,30 @@ class TestWidth:
             d = detect(pose, pole, 0.3, source=source, measured_width=measured or None)
             assert d is not None
             events += tr.add(d, pose)
+            seen = sorted(w for _, w in widths[4:i + 1])
             assert tr.tracks[0].width_m == (VEHICLE.tracker.radar_only_width_m if i < 5
-                                            else max(w for _, w in widths[4:i + 1]))
+                                            else seen[math.ceil(0.75 * len(seen)) - 1])
         (update,) = of(Updated, events)
         assert update.previous[2] == VEHICLE.tracker.radar_only_width_m
         assert update.track.width_m == pytest.approx(0.30)
         # The centre moves by half the change of width along the bearing.
         assert update.moved_m == pytest.approx((VEHICLE.tracker.radar_only_width_m - 0.30) / 2,
                                                abs=0.01)
-        assert tr.tracks[0].width_m == 0.35
-        assert tr.tracks[0].east_m == pytest.approx(-15.0 + 0.15 - 0.175, abs=0.01)
+        assert tr.tracks[0].width_m == 0.30  # of 0.20, 0.25, 0.30, 0.35
+        assert tr.tracks[0].east_m == pytest.approx(-15.0, abs=0.01)
+
+    def test_a_few_merged_contours_do_not_widen_it(self) -> None:
+        """A pole with a tree behind it on the same bearing: most contours are the pole's
+        0.3 m, one in five the merged 1.8 m of both. The width stays the pole's."""
+        tr = tracker()
+        pole = (0.0, -25.0)
+        for i in range(40):
+            pose = flying_west(i / FPS)
+            d = detect(pose, pole, 0.3, source="fused",
+                       measured_width=1.8 if i % 5 == 4 else 0.3)
+            assert d is not None
+            tr.add(d, pose)
+        assert tr.tracks[0].width_m == pytest.approx(0.3)
 
 
 class TestRefinement:

@@ -59,12 +59,15 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   nearest ones). It converges on the true centre as the detections' errors average out.
 * **Width**: an obstacle the camera has not measured (``source == "radar_only"``: camera
   silent, no contour) is ``tracker.radar_only_width_m`` wide (1 m, the contour search's own
-  fallback). From the ``fused_width_n``-th fused detection on, the width is the *largest*
-  fused width seen, so it never shrinks below what the camera measured: the paper's widths
-  are underestimates (Table 4: up to 27.3 % short, shorter with distance), a clipped contour
-  is a lower bound, and a width that only grows never brings the planner's disc closer to
-  something it was told was there. The one step down is from the radar-only stand-in to the
-  first measured width.
+  fallback). From the ``fused_width_n``-th fused detection on, the width is the upper
+  :data:`WIDTH_QUANTILE` (nearest rank) of the fused widths of the last :data:`MAX_SAMPLES`
+  fused detections: with a few it is the largest (the paper's widths are underestimates,
+  Table 4: up to 27.3 % short, and a clipped contour is a lower bound); with many, a quarter
+  of them may be wrong without moving it. It was the largest until the closed loop showed
+  why not: a pole with a tree 9 m behind it on the same bearing gets the merged contour of
+  both now and then (0.3 m measured on most frames, 1.5–2.1 m on a few), and the largest
+  made a 0.3 m pole 2.6 m wide, which turned the detour into a no-path hold at 5 m/s. The
+  one step down from the radar-only stand-in to the first measured widths remains.
 * **Updates**: a confirmed track whose centre has moved, or whose width has changed, by more
   than ``update_m`` (0.2 m, under one 0.25 m planning-grid cell) since it was last reported
   emits :class:`Updated`.
@@ -91,6 +94,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
@@ -104,6 +108,8 @@ if TYPE_CHECKING:
 
 #: Detections kept per track for its estimate (6.7 s at 30 fps).
 MAX_SAMPLES = 200
+#: The quantile of the fused widths a track is given (module docstring, "Width").
+WIDTH_QUANTILE = 0.75
 
 WidthSource = Literal["camera", "radar_only"]
 
@@ -199,7 +205,7 @@ class _TrackState:
     hit_times: deque[float] = field(default_factory=deque)
     hits: int = 0
     fused_hits: int = 0
-    max_fused_width_m: float = 0.0
+    fused_widths: deque[float] = field(default_factory=lambda: deque(maxlen=MAX_SAMPLES))
     height_m: float = 0.0
     last_t: float = -math.inf
     north_m: float = 0.0
@@ -210,9 +216,18 @@ class _TrackState:
     reported: tuple[float, float, float] | None = None
 
     def width(self, fused_width_n: int) -> tuple[float, WidthSource]:
+        measured = _upper_quantile(self.fused_widths, WIDTH_QUANTILE)
         if self.fused_hits >= fused_width_n:
-            return self.max_fused_width_m, "camera"
-        return max(self.radar_only_width_m, self.max_fused_width_m), "radar_only"
+            return measured, "camera"
+        return max(self.radar_only_width_m, measured), "radar_only"
+
+
+def _upper_quantile(values: Iterable[float], q: float) -> float:
+    """The nearest-rank ``q`` quantile (the ⌈q·n⌉-th smallest), 0 for none."""
+    ordered = sorted(values)
+    if not ordered:
+        return 0.0
+    return ordered[max(0, math.ceil(q * len(ordered)) - 1)]
 
 
 class Tracker:
@@ -373,7 +388,7 @@ class Tracker:
         track.hits += 1
         if fused:
             track.fused_hits += 1
-            track.max_fused_width_m = max(track.max_fused_width_m, width_m)
+            track.fused_widths.append(width_m)
         if math.isfinite(height_m):
             track.height_m = max(track.height_m, height_m)
         track.last_t = max(track.last_t, t)
