@@ -76,6 +76,25 @@ class TestPlanDetour:
         assert gentle.min_clearance_m > INFLATE
         assert gentle.waypoints_ne[:2] == steep.waypoints_ne[:2]
 
+    def test_gentle_rejoin_reaches_past_the_grid(self) -> None:
+        """The obstacle near the grid's far edge (30 m ahead): the 20° leg back ends beyond
+        the grid (the closed loop's steep 58° rejoin overshot 1.1 m at 3 m/s), checked
+        against the obstacles there geometrically; one beside that leg keeps it off."""
+        pole = Circle(0.0, 26.0, 0.15)
+        gentle = detour((0.0, 0.0), EAST_ROW, [pole], rejoin_angle_deg=20.0)
+        (n0, e0), (n1, e1) = gentle.waypoints_ne[-2:]
+        assert math.degrees(math.atan2(abs(n1 - n0), abs(e1 - e0))) <= 20.0 + 1e-6
+        assert gentle.rejoin_along_m > 30.0
+        assert gentle.min_clearance_m > INFLATE
+        # An obstacle off the row's corridor (2.3 m aside) but within the inflation of that
+        # leg, beyond the grid: the leg is refused, the rejoin stays clear of it.
+        beside = Circle(math.copysign(2.3, n0), 30.5, 0.2)
+        kept = detour((0.0, 0.0), EAST_ROW, [pole, beside], rejoin_angle_deg=20.0)
+        seg = np.array(kept.waypoints_ne)
+        fine = np.concatenate([np.linspace(a, b, 200) for a, b in itertools.pairwise(seg)])
+        assert min(math.dist(p, (beside.x, beside.y)) - beside.radius_m
+                   for p in fine) > INFLATE
+
     def test_gentle_rejoin_kept_steep_when_the_row_ends(self) -> None:
         """No room down the row for a gentle leg (the row ends just past the obstacle): the
         plan is the shortest path's."""

@@ -39,7 +39,7 @@ is raised, and the flight layer holds and reports.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from itertools import pairwise
 
@@ -159,9 +159,11 @@ def plan_detour(
     if escape is not None:
         waypoints = (position_ne, *waypoints)
     if rejoin_angle_deg is not None:
-        limit = min(row.length_m, along0 + ahead - frame.resolution_m)
-        waypoints, rejoin_along = _gentle_rejoin(waypoints, frame, blocked, start_row, d,
-                                                 rejoin_along, limit, rejoin_angle_deg)
+        def free(a: NE, b: NE) -> bool:
+            return _free_leg(frame, blocked, a, b, obstacles, inflation_m, field_ne, zones_ne)
+
+        waypoints, rejoin_along = _gentle_rejoin(waypoints, start_row, d, rejoin_along,
+                                                 row.length_m, rejoin_angle_deg, free)
     return Detour(
         waypoints_ne=waypoints,
         rejoin_ne=waypoints[-1],
@@ -321,12 +323,13 @@ def _rejoin(frame: GridFrame, blocked: npt.NDArray[np.bool_], row: Row, start_ro
                       reason="no free rejoin point on the row inside the planning grid")
 
 
-def _gentle_rejoin(waypoints: tuple[NE, ...], frame: GridFrame, blocked: npt.NDArray[np.bool_],
-                   start_row: np.ndarray, d: np.ndarray, rejoin_along: float, limit: float,
-                   angle_deg: float) -> tuple[tuple[NE, ...], float]:
+def _gentle_rejoin(waypoints: tuple[NE, ...], start_row: np.ndarray, d: np.ndarray,
+                   rejoin_along: float, limit: float, angle_deg: float,
+                   free: Callable[[NE, NE], bool]) -> tuple[tuple[NE, ...], float]:
     """Step 5 of the module docstring: the waypoints with the last leg meeting the row at no
     more than ``angle_deg``, and the new rejoin point's distance along the row (unchanged when
-    no turning point has a free straight leg to a rejoin point within ``limit``)."""
+    no turning point has a ``free`` straight leg to a rejoin point within ``limit``, the
+    row's end)."""
     tan = math.tan(math.radians(angle_deg))
     if len(waypoints) < 3 or not tan > 0:
         return waypoints, rejoin_along
@@ -340,17 +343,37 @@ def _gentle_rejoin(waypoints: tuple[NE, ...], frame: GridFrame, blocked: npt.NDA
             continue
         target = start_row + along * d
         rejoin = (float(target[0]), float(target[1]))
-        if _free_segment(frame, blocked, waypoints[k], rejoin):
+        if free(waypoints[k], rejoin):
             return (*waypoints[:k + 1], rejoin), along
     return waypoints, rejoin_along
 
 
-def _free_segment(frame: GridFrame, blocked: npt.NDArray[np.bool_], a: NE, b: NE) -> bool:
-    """Every point of the segment (sampled at a quarter cell) in a free cell of the grid."""
+def _free_leg(frame: GridFrame, blocked: npt.NDArray[np.bool_], a: NE, b: NE,
+              obstacles: Sequence[Circle], inflation_m: float, field_ne: Sequence[NE] | None,
+              zones_ne: Sequence[Sequence[NE]]) -> bool:
+    """Every point of the segment free: in a free cell inside the grid; beyond it (a gentle
+    rejoin may reach past the grid's far edge: the 20° leg from a corner 3 m off the row runs
+    8 m along it) farther than ``inflation_m`` from every obstacle and exclusion zone, and a
+    cell's width inside the field (the grid's own rule, :func:`_eroded`)."""
     n = max(1, math.ceil(math.dist(a, b) / (frame.resolution_m / 4)))
+    res = frame.resolution_m
+    field_poly = None if field_ne is None else Polygon(tuple(field_ne))
+    zones = [Polygon(tuple(z)) for z in zones_ne]
     for k in range(n + 1):
-        cell = frame.cell_of(a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n)
-        if not frame.contains(cell) or blocked[cell]:
+        x, y = a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n
+        cell = frame.cell_of(x, y)
+        # The grid's outer ring counts as outside: _eroded blocks it for want of neighbours.
+        if 0 < cell[0] < frame.rows - 1 and 0 < cell[1] < frame.cols - 1:
+            if blocked[cell]:
+                return False
+            continue
+        if obstacles and clearance_m(obstacles, x, y) <= inflation_m:
+            return False
+        if any(distance_to(z, x, y) <= inflation_m for z in zones):
+            return False
+        if field_poly is not None and any(
+                distance_to(field_poly, x + dx, y + dy) > 0.0
+                for dx in (-res, 0.0, res) for dy in (-res, 0.0, res)):
             return False
     return True
 
