@@ -61,6 +61,24 @@ class TestPathTracker:
                                 end_speed_mps=3.0)
             assert t.speed_at(10.0) <= plain.speed_at(10.0) + 1e-12
 
+    def test_a_slow_down_is_commanded_early_not_a_speed_up(self) -> None:
+        """With ``anticipate_s`` the speed sent before a corner is the profile's that much
+        flight time further on (PX4 follows a falling speed late); from a stop it is not."""
+        kw = {"cruise_mps": 4.0, "accel_mps2": 1.5, "start_speed_mps": 4.0,
+              "end_speed_mps": 4.0, "lead_m": 0.3}
+        plain = PathTracker(L_PATH, **kw)
+        early = PathTracker(L_PATH, anticipate_s=1.0, **kw)
+        c_plain, c_early = plain.command((0.0, 5.0)), early.command((0.0, 5.0))
+        v = plain.speed_at(5.3)
+        assert math.hypot(*c_plain.velocity) == pytest.approx(v)
+        assert math.hypot(*c_early.velocity) == pytest.approx(plain.speed_at(5.3 + v))
+        assert math.hypot(*c_early.velocity) < v
+        # Speeding up from a stop: the same speed as without anticipation.
+        kw["start_speed_mps"] = 0.0
+        start_plain = PathTracker(L_PATH, **kw).command((0.0, 0.5))
+        start_early = PathTracker(L_PATH, anticipate_s=1.0, **kw).command((0.0, 0.5))
+        assert start_early.velocity == pytest.approx(start_plain.velocity)
+
     def test_progress_never_runs_back(self) -> None:
         """Progress is monotonic, and a doubled-back path does not let it jump ahead."""
         hairpin = [(0.0, 0.0), (0.0, 10.0), (1.0, 10.0), (1.0, 0.0)]

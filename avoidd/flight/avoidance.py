@@ -118,8 +118,10 @@ STALL_TIMEOUT_S = 20.0
 #: An unresolved conflict mid-detour (no new path yet) is planned again this much further
 #: along the path, metres.
 DEFER_STEP_M = 1.0
-#: A replan mid-detour starts at least this far along the old path, metres (see _splice).
+#: A replan mid-detour starts at least this far along the old path, metres (see _splice);
+#: the new path keeps the old one from SPLICE_BACK_M behind the vehicle on.
 SPLICE_MIN_M = 2.0
+SPLICE_BACK_M = 1.0
 
 #: Added to the obstacle inflation when planning, metres. The planned path keeps the safety
 #: radius (half the wheelbase + ``safety_margin_m``) from every obstacle, and its turning points
@@ -446,7 +448,7 @@ class AvoidanceExecutor:
                               accel_mps2=DETOUR_ACCEL_FRACTION * self._cfg.airframe.max_accel_mps2,
                               start_speed_mps=start_speed, end_speed_mps=cruise_mps,
                               lead_m=CARROT_LEAD_M, corner_overshoot_m=CORNER_OVERSHOOT_M,
-                              response_s=RESPONSE_S)
+                              response_s=RESPONSE_S, anticipate_s=RESPONSE_S)
         return _Path(detour.waypoints_ne, tracker, rejoin_s, detour.rejoin_along_m)
 
     async def _fly(self, detour: Detour, record: DetourRecord, fly: _FlyArgs, *,
@@ -647,7 +649,10 @@ class AvoidanceExecutor:
         ahead = max(SPLICE_MIN_M, speed * lead + self._cfg.braking.stop_distance_at(speed))
         done = path.tracker.progress_m
         route_pts = extend(list(path.waypoints_ne), fly.row.direction, REJOIN_RUNOUT_M)
-        prefix = section(route_pts, done, done + ahead)
+        # From SPLICE_BACK_M behind the vehicle's projection: a new path that began at the
+        # projection would hide the corner the vehicle may be in (its first vertex has no
+        # incoming leg), and the tracker would fly through it at full speed.
+        prefix = section(route_pts, max(0.0, done - SPLICE_BACK_M), done + ahead)
         if len(prefix) < 2:
             prefix = [prefix[0], prefix[0]]
         c = detour_conflict(prefix, fly.row, obstacles, rejoin_along_m=math.inf,

@@ -27,7 +27,12 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   cut a 57° slalom crossing to within 2.3 m of a tree planned at 3.25 m) — approached and left with
   ``accel_mps2``; starting from ``start_speed_mps`` (the vehicle's speed now: 0 after a brake,
   the row speed when avoiding from motion). ``end_speed_mps`` is the speed at the path's end
-  (the row speed when the mission resumes there, so the vehicle need not stop).
+  (the row speed when the mission resumes there, so the vehicle need not stop). With
+  ``anticipate_s`` a slow-down is commanded that much flight time early: the speed sent is the
+  lower of the profile's at the carrot and at ``anticipate_s · v`` beyond it. PX4 follows a
+  falling speed late (its velocity loop and the tilt it needs to brake), so a vehicle sent the
+  profile itself reached a 90° corner at 2.3 m/s, not 0.3 m/s, and ran 1.2 m wide of it
+  towards a tree at 5 m/s (closed loop); speeding up is never anticipated.
 * **Done** when the projection is within :attr:`done_m` of the end.
 
 All positions are (north, east) metres in one frame, the caller's.
@@ -68,7 +73,7 @@ class PathTracker:
                  start_speed_mps: float = 0.0, end_speed_mps: float = 0.0,
                  lead_m: float = 0.3, done_m: float = 0.5,
                  min_corner_fraction: float = 0.25, corner_overshoot_m: float | None = None,
-                 response_s: float = 0.6) -> None:
+                 response_s: float = 0.6, anticipate_s: float = 0.0) -> None:
         pts = [points[0]]
         for p in points[1:]:
             if math.dist(p, pts[-1]) > 1e-6:
@@ -84,6 +89,7 @@ class PathTracker:
         self.accel_mps2 = accel_mps2
         self.lead_m = lead_m
         self.done_m = done_m
+        self.anticipate_s = max(0.0, anticipate_s)
         self._cum = [0.0]
         for a, b in pairwise(pts):
             self._cum.append(self._cum[-1] + math.dist(a, b))
@@ -150,6 +156,8 @@ class PathTracker:
         target_s = min(self.length_m, s + self.lead_m)
         target, tangent = self.point_at(target_s)
         speed = self.speed_at(target_s)
+        if self.anticipate_s > 0:
+            speed = min(speed, self.speed_at(target_s + speed * self.anticipate_s))
         done = self.length_m - s <= self.done_m
         return Command(target, (tangent[0] * speed, tangent[1] * speed), s, cross, done)
 
