@@ -42,7 +42,8 @@ or all of it in one call, :func:`fly_field`.
 * **Every radar target in view is tracked**: the fusion loop's nearest target inside the
   extraction distance gets its contour, the others go to the tracker radar-only
   (:mod:`avoidd.perception.loop`, "Every target in reach"); ground returns are rejected by
-  the tracker, and detections are ignored while PX4 reports the vehicle on the ground.
+  the tracker, and detections are ignored while PX4 reports the vehicle on the ground and
+  while the run takes off or lands (:data:`CLIMB_AND_DESCENT`).
 * **How far ahead the fusion works.** Contours are extracted only for radar targets within
   ``SprayRun.planning_horizon(v) + v · sensing.lead_s`` (v the route's fastest leg), at most
   the radar's range: far enough that a track is confirmed before the run must act on it,
@@ -95,6 +96,9 @@ log = structlog.get_logger()
 
 #: How often the health task judges the sensors and ages the tracks, wall seconds.
 HEALTH_PERIOD_S = 0.02
+#: The run's states in which detections are not tracked (Perception._detection).
+CLIMB_AND_DESCENT = frozenset({RunState.PREFLIGHT, RunState.ARMING, RunState.TAKEOFF,
+                               RunState.LANDING})
 #: A detection this much older than the run's decision to avoid did not trigger it, wall s
 #: (three camera periods at 30 fps: the obstacle was in view when the decision was taken).
 IN_VIEW_S = 0.1
@@ -390,8 +394,11 @@ class Perception:
             await self._detection(obstacle)
 
     async def _detection(self, obstacle: Obstacle) -> None:
-        if not self._vehicle.state.in_air:
-            self._on_ground += 1  # standing or landing: the radar looks along the ground
+        if not self._vehicle.state.in_air or self._run.state in CLIMB_AND_DESCENT:
+            # Standing, climbing off or settling onto the ground: the radar looks along it,
+            # and what it returns there is clutter (a ghost confirmed in the climb, 5 m from
+            # the take-off point, once ended a run held); nothing is flown around then.
+            self._on_ground += 1
             return
         for event in self.tracker.update(obstacle, self.history):
             match event:
