@@ -63,20 +63,32 @@ Choices
 * **SIGHUP** (:meth:`Daemon.reload`) re-reads the field files, all or nothing (a broken file
   keeps the old set, logged with its file and key), and logs what was added, removed and
   changed; refused while a run is in progress (logged as ``daemon.reload_refused``).
-* **Liveness for the watchdog**: :meth:`Daemon.alive` is true while the monitor task ticks
-  (the event loop turns) and the fusion loop's tasks and the run's task are alive;
-  ``heartbeat`` (a constructor hook) is called on every tick for which it is true.
+* **systemd** (``notify``, :mod:`avoidd.sdnotify`): ``READY=1`` once the start order has gone
+  through; ``STATUS=`` whenever :meth:`Daemon.status_line` changes (it is checked every monitor
+  tick: the phase, what it waits for or what is wrong, the run's state and row, e.g. ``ready;
+  run north: mission row 2/4``); ``RELOADING=1`` then ``READY=1`` around a SIGHUP reload that
+  is carried out (not one refused, nor one before ready); ``STOPPING=1`` first thing in
+  :meth:`Daemon.aclose`.
+* **Heartbeats for the watchdog** (``watchdog``, a :class:`~avoidd.watchdog.WatchdogPinger`
+  started before the daemon): ``monitor`` (every monitor tick, only while no task of the
+  daemon has failed; stale after :data:`ALIVE_WITHIN_S`), ``fusion`` (every turn of the fusion
+  loop, registered once the sensors are open; its waits for frames are bounded, so a camera
+  that delivers nothing keeps it beating: that is degraded, not wedged; stale after
+  :func:`fusion_max_age_s`) and ``flight`` (the run's, :class:`~avoidd.flight.spray_run.
+  SprayRun`'s "Heartbeat", registered from ``start`` until the run ends; stale after
+  :data:`FLIGHT_MAX_AGE_S`). A vehicle that is missing does not stop the pings: waiting for
+  it is the daemon working (systemd's ``TimeoutStartSec=infinity``, ``systemd/README.md``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import enum
 import math
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -140,6 +152,7 @@ from avoidd.service import (
     SensorsSilentError,
     new_run,
 )
+from avoidd.watchdog import Heartbeat, WatchdogPinger
 
 log = structlog.get_logger()
 
@@ -149,8 +162,11 @@ MONITOR_PERIOD_S = 0.1
 START_TIMEOUT_S = 30.0
 #: ``abort``/``rtl``/``land`` wait this long for the run to carry the command out.
 COMMAND_TIMEOUT_S = 10.0
-#: :meth:`Daemon.alive` is false when the monitor has not ticked for this long.
+#: The monitor's heartbeat is stale after this long without a tick, wall seconds.
 ALIVE_WITHIN_S = 2.0
+#: The run's heartbeat is stale after this long, wall seconds: longer than its longest step
+#: between beats (a MAVSDK call, a brake-first stop; SprayRun's "Heartbeat").
+FLIGHT_MAX_AGE_S = 10.0
 #: PX4's take-off climb (MPC_TKO_SPEED with its ramp) and land descent (MPC_LAND_SPEED), m/s,
 #: and the land detector's delay, s: for :func:`expected_time_s`.
 TAKEOFF_CLIMB_MPS = 0.7
@@ -181,12 +197,13 @@ _DROPPED_FIELDS = frozenset({"timestamp", "level", "log_level", "logger"})
 
 
 class Notify(Protocol):
-    """What the daemon tells systemd (:mod:`avoidd.sdnotify`'s ``Notifier`` fits)."""
+    """What the daemon tells systemd (:mod:`avoidd.sdnotify`'s ``Notifier`` fits; the
+    watchdog's pings are the :class:`~avoidd.watchdog.WatchdogPinger`'s)."""
 
-    def ready(self) -> None: ...
-    def status(self, text: str) -> None: ...
-    def watchdog(self) -> None: ...
-    def stopping(self) -> None: ...
+    def ready(self) -> object: ...
+    def status(self, text: str) -> object: ...
+    def reloading(self) -> object: ...
+    def stopping(self) -> object: ...
 
 
 class NullNotify:
@@ -198,11 +215,17 @@ class NullNotify:
     def status(self, text: str) -> None:
         pass
 
-    def watchdog(self) -> None:
+    def reloading(self) -> None:
         pass
 
     def stopping(self) -> None:
         pass
+
+
+def fusion_max_age_s(config: VehicleConfig) -> float:
+    """The fusion loop's heartbeat is stale after this long: it beats at least every
+    ``sensing.camera_timeout_s`` (a frame or the wait for one timing out)."""
+    return max(ALIVE_WITHIN_S, 4.0 * config.sensing.camera_timeout_s)
 
 
 class Phase(enum.Enum):
@@ -343,13 +366,13 @@ def _forwarded(name: str) -> bool:
 class Daemon:
     """``avoidd serve`` (module docstring). Implements :class:`avoidd.control.api.Controller`.
 
-    ``notify`` gets READY / STATUS / STOPPING (default: none); ``heartbeat`` is called on
-    every monitor tick while :meth:`alive` (for a watchdog pinger); ``bus`` is where events go
-    (default: a new :class:`EventBus`, also :attr:`bus`).
+    ``notify`` gets READY / STATUS / RELOADING / STOPPING (default: none); ``watchdog`` gets
+    the heartbeats (module docstring; default: none); ``bus`` is where events go (default: a
+    new :class:`EventBus`, also :attr:`bus`).
     """
 
     def __init__(self, configs: ConfigDir, *, notify: Notify | None = None,
-                 heartbeat: Callable[[], None] | None = None,
+                 watchdog: WatchdogPinger | None = None,
                  bus: EventBus | None = None) -> None:
         self.configs = configs
         self.vehicle_cfg = configs.vehicle
@@ -357,9 +380,9 @@ class Daemon:
         self.time_scale = configs.service.time_scale
         self.bus = bus if bus is not None else EventBus()
         self.notify: Notify = notify if notify is not None else NullNotify()
-        self._heartbeat = heartbeat
-        #: Last tick of each loop, ``time.monotonic()``: "monitor" (the event loop turns).
-        self.heartbeats: dict[str, float] = {}
+        self._pinger = watchdog
+        self._beats: list[Heartbeat] = []
+        self._sent_status: str | None = None
         self._tasks = TaskOwner("daemon", on_failure=self._task_failed)
         self._fields: dict[str, FieldEntry] = {}
         self._sensing: Sensing | None = None
@@ -407,8 +430,9 @@ class Daemon:
         log.info("daemon.configs_valid", config_dir=str(self.configs.path),
                  fields=sorted(self._fields), state_dir=str(self.configs.state_dir),
                  connect=self.url, time_scale=self.time_scale)
+        monitor = self._heartbeat("monitor", ALIVE_WITHIN_S)
         self._tasks.spawn(self._bring_up(), "bring-up")
-        self._tasks.spawn(self._monitor(), "monitor")
+        self._tasks.spawn(self._monitor(monitor), "monitor")
 
     async def aclose(self) -> None:
         """Shut down (module docstring, "Shutdown"). Safe to call twice."""
@@ -417,6 +441,7 @@ class Daemon:
         self._closed = True
         self._stopping = True
         self.notify.stopping()
+        self._send_status()
         log.info("daemon.stopping", run_in_progress=self._run_in_progress())
         try:
             active = self._active
@@ -433,6 +458,9 @@ class Daemon:
                     await self._vehicle.aclose()
                 if self._sensing is not None:
                     await self._sensing.aclose()
+                for beat in self._beats:
+                    if self._pinger is not None:
+                        self._pinger.unregister(beat)
                 log.info("daemon.stopped")
                 avoidd_log.remove_sink(self._on_log)
 
@@ -462,13 +490,15 @@ class Daemon:
         """The start order (module docstring), each missing device retried."""
         retry = self.configs.service.service.retry_s
         while self._sensing is None:
-            sensing = Sensing(self.vehicle_cfg)
+            fusion = Heartbeat("fusion", fusion_max_age_s(self.vehicle_cfg))
+            sensing = Sensing(self.vehicle_cfg, heartbeat=fusion.beat)
             try:
                 await sensing.open()
             except (SensorError, CameraError) as err:
                 self._waiting(f"waiting for the sensors: {err}")
                 await asyncio.sleep(retry)
                 continue
+            self._register(fusion)
             self._sensing = sensing
         log.info("daemon.sensors_opened", radar=self.vehicle_cfg.radar.port,
                  camera=self.vehicle_cfg.camera.source)
@@ -510,28 +540,56 @@ class Daemon:
         if what != self._waiting_for:
             self._waiting_for = what
             log.warning("daemon.waiting", reason=what)
-            self.notify.status(f"starting: {what}")
             self._watch.dirty = True
 
     # -- the monitor ----------------------------------------------------------------------------
 
-    async def _monitor(self) -> None:
+    def _heartbeat(self, name: str, max_age_s: float) -> Heartbeat:
+        return self._register(Heartbeat(name, max_age_s))
+
+    def _register(self, beat: Heartbeat) -> Heartbeat:
+        self._beats.append(beat)
+        if self._pinger is not None:
+            self._pinger.register(beat)
+        return beat
+
+    def _unregister(self, beat: Heartbeat) -> None:
+        if beat in self._beats:
+            self._beats.remove(beat)
+        if self._pinger is not None:
+            self._pinger.unregister(beat)
+
+    async def _monitor(self, beat: Heartbeat) -> None:
         while True:
             now = time.monotonic()
-            self.heartbeats["monitor"] = now
             self._tick(now)
-            if self._heartbeat is not None and self.alive():
-                self._heartbeat()
+            if self._tasks.failure is None:
+                beat.beat()
             await asyncio.sleep(MONITOR_PERIOD_S)
 
-    def alive(self) -> bool:
-        """The monitor ticked lately, and the fusion loop and a run in progress are alive."""
-        beat = self.heartbeats.get("monitor")
-        if beat is None or time.monotonic() - beat > ALIVE_WITHIN_S:
-            return False
-        if self._sensing is not None and not self._sensing.fusion.running:
-            return False
-        return self._tasks.failure is None
+    def status_line(self) -> str:
+        """The one line systemd shows (``STATUS=``): the phase and why, and the run."""
+        phase = self.phase()
+        if phase is Phase.STARTING:
+            return f"starting: {self._waiting_for}"
+        text: str = str(phase.value)
+        if phase is Phase.DEGRADED:
+            text += ": " + "; ".join(self._watch.problems)
+        a = self._active
+        if a is not None and a.in_progress:
+            k = a.run.next_item
+            row = current_row(a.route, k)
+            total = len(a.route.rows)
+            where = (f" row {row + 1}/{total}" if row is not None
+                     else f", {len(rows_completed(a.route, k))}/{total} rows done")
+            text += f"; run {a.entry.stem}: {a.run.state.value}{where}"
+        return text
+
+    def _send_status(self) -> None:
+        line = self.status_line()
+        if line != self._sent_status:
+            self._sent_status = line
+            self.notify.status(line)
 
     def _tick(self, now: float) -> None:
         w = self._watch
@@ -563,13 +621,11 @@ class Daemon:
         if phase is not w.phase or problems != w.problems:
             if phase is Phase.DEGRADED:
                 log.warning("daemon.degraded", problems=problems)
-                self.notify.status("degraded: " + "; ".join(problems))
             elif phase is Phase.READY and w.phase is Phase.DEGRADED:
                 log.info("daemon.recovered")
-            if phase is Phase.READY:
-                self.notify.status("ready" + self._run_note())
             w.phase, w.problems = phase, problems
             w.dirty = True
+        self._send_status()
         self._publish_status(now)
 
     def _judge_sensors(self, now: float) -> None:
@@ -599,13 +655,8 @@ class Daemon:
         if status == w.last_status and not w.dirty:
             return
         w.last_status, w.last_publish, w.dirty = status, now, False
-        self.bus.status(status)
-
-    def _run_note(self) -> str:
-        a = self._active
-        if a is None or not a.in_progress:
-            return ""
-        return f"; run {a.entry.stem}: {a.run.state.value}"
+        # Its own copy: the bus holds it until every subscriber's connection has written it.
+        self.bus.status(copy.deepcopy(status))
 
     # -- events ---------------------------------------------------------------------------------
 
@@ -627,9 +678,8 @@ class Daemon:
         line.pop("t", None)
         self.bus.event(name, **line)
         self._watch.dirty = True
-        if name == "run.state" and self._up:
-            self.notify.status(f"{self._watch.phase.value if self._watch.phase else 'ready'}"
-                               f"{self._run_note()}")
+        if name == "run.state":
+            self._send_status()
 
     def subscribe(self) -> Subscription:
         """A new subscriber of :attr:`bus` (the server replies with :meth:`status` first; the
@@ -717,6 +767,16 @@ class Daemon:
                         f"{a.entry.stem}, {a.run.state.value}); the field files are re-read "
                         "only between runs")
             return False
+        up = self._up
+        if up:
+            self.notify.reloading()
+        try:
+            return await self._reload_fields()
+        finally:
+            if up:
+                self.notify.ready()
+
+    async def _reload_fields(self) -> bool:
         folder = self.configs.path / FIELDS_DIR
         try:
             fields = await asyncio.to_thread(load_fields, folder)
@@ -738,7 +798,8 @@ class Daemon:
     # -- Controller: queries --------------------------------------------------------------------
 
     async def status(self) -> Status:
-        return self.status_now()
+        """A fresh :meth:`status_now`: nothing in it is shared with the daemon's state."""
+        return copy.deepcopy(self.status_now())
 
     def phase(self) -> Phase:
         if self._stopping:
@@ -971,18 +1032,20 @@ class Daemon:
             if holder:
                 holder[0].detour_start = start
 
+        beat = self._heartbeat("flight", FLIGHT_MAX_AGE_S)
         run, perception = new_run(
             self._sensing, self._vehicle, entry.route, self.vehicle_cfg, field_cfg=entry.config,
             progress=self.progress_path(entry.stem), metrics=self.metrics_path(entry.stem),
-            fresh=fresh, time_scale=self.time_scale, on_avoid_start=avoid_started)
+            fresh=fresh, time_scale=self.time_scale, on_avoid_start=avoid_started,
+            heartbeat=beat.beat)
         active = ActiveRun(entry, entry.route, run, perception, mode)
         holder.append(active)
         self._active = active
-        active.task = self._tasks.spawn(self._fly(active), f"run:{entry.stem}")
+        active.task = self._tasks.spawn(self._fly(active, beat), f"run:{entry.stem}")
         log.info("daemon.run_started", field=entry.stem, mode=mode, fresh=fresh)
         return active
 
-    async def _fly(self, a: ActiveRun) -> None:
+    async def _fly(self, a: ActiveRun, beat: Heartbeat) -> None:
         try:
             async with a.perception:
                 a.result = await a.run.run()
@@ -994,6 +1057,7 @@ class Daemon:
             log.exception("daemon.run_failed", field=a.entry.stem, error=repr(err))
             a.error = f"internal error: {err!r}"
         finally:
+            self._unregister(beat)
             await self._refresh_progress(a.entry.stem)
             log.info("daemon.run_ended", field=a.entry.stem, state=a.run.state.value,
                      reason=a.result.reason if a.result is not None else a.error,

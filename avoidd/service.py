@@ -191,7 +191,9 @@ class SensorJudge:
 class Sensing:
     """The radar reader, the camera and the fusion loop of one vehicle (module docstring)."""
 
-    def __init__(self, config: VehicleConfig) -> None:
+    def __init__(self, config: VehicleConfig, *,
+                 heartbeat: Callable[[], None] | None = None) -> None:
+        """``heartbeat``: the fusion loop's, called every iteration (:class:`FusionLoop`)."""
         self.config = config
         r, s = config.radar, config.sensing
         self.radar = RadarReader(r.port, r.protocol, baud=r.baud, stale_after_s=r.stale_after_s)
@@ -203,7 +205,7 @@ class Sensing:
             extrinsics=Extrinsics.from_config(config.mounting), camera_config=config.camera,
             contour=ContourParams.for_radar(r), camera_timeout_s=s.camera_timeout_s,
             radar_only_when_camera_silent=s.camera_lost == "radar_only",
-            camera_fps=config.camera.fps)
+            camera_fps=config.camera.fps, heartbeat=heartbeat)
         self._opened: list[Any] = []
 
     async def __aenter__(self) -> Sensing:
@@ -478,10 +480,12 @@ def new_run(sensing: Sensing, vehicle: Vehicle, route: Route, vehicle_cfg: Vehic
             field_cfg: FieldConfig, progress: Path | None = None, metrics: Path | None = None,
             fresh: bool = False, time_scale: float = 1.0,
             on_avoid_start: Callable[[tuple[int, ...], str], None] | None = None,
+            heartbeat: Callable[[], None] | None = None,
             ) -> tuple[SprayRun, Perception]:
     """One :class:`SprayRun` and the :class:`Perception` that feeds it, wired together (the
     manoeuvre and setpoint hooks for the latency metrics); ``on_avoid_start`` is called too
-    (``avoidd serve`` keeps the detour's start for its status). Start the perception (``async
+    (``avoidd serve`` keeps the detour's start for its status); ``heartbeat`` is the flight
+    loop's (:class:`SprayRun`). Start the perception (``async
     with``) around ``run.run()``."""
     perception: Perception | None = None
 
@@ -497,7 +501,7 @@ def new_run(sensing: Sensing, vehicle: Vehicle, route: Route, vehicle_cfg: Vehic
 
     run = SprayRun(vehicle, route, vehicle_cfg, field_cfg=field_cfg, progress_path=progress,
                    metrics_path=metrics, fresh=fresh, time_scale=time_scale,
-                   before_setpoint=hook, on_avoid_start=started)
+                   before_setpoint=hook, on_avoid_start=started, heartbeat=heartbeat)
     perception = Perception(sensing, vehicle, run, vehicle_cfg, time_scale=time_scale)
     return run, perception
 

@@ -108,6 +108,14 @@ class WatchdogPinger:
         self._heartbeats.append(hb)
         return hb
 
+    def register(self, hb: Heartbeat) -> None:
+        """Watch ``hb`` (made without a pinger, e.g. before its loop could start) from now:
+        it starts fresh, and :meth:`Heartbeat.__exit__` unregisters it."""
+        hb.beat()
+        hb._pinger = self
+        if hb not in self._heartbeats:
+            self._heartbeats.append(hb)
+
     def unregister(self, hb: Heartbeat) -> None:
         """Stop watching ``hb`` (safe to call twice)."""
         if hb in self._heartbeats:

@@ -6,12 +6,21 @@ checked first: any problem is printed as ``FILE: key: reason`` and the exit stat
 that the daemon does not exit because a device is missing or goes away (it waits, and says
 why in its status); it exits 0 on SIGTERM or SIGINT, having put an airborne vehicle in Hold.
 SIGHUP re-reads the field files (refused while a run is in progress; the log says so).
+
+Wiring (:func:`serve`, in this order): the systemd notifier (``$NOTIFY_SOCKET``, a no-op
+without it) and the watchdog pinger (``$WATCHDOG_USEC``), started first so that a start that
+wedges stops the pings; the :class:`~avoidd.daemon.Daemon` (its start order runs in the
+background); the control socket (:class:`~avoidd.control.server.ControlServer`: ``[service]
+socket``, ``socket_group``, ``permitted_uids`` and ``permitted_groups``), started at once so
+that ``avoidctl status`` answers while the daemon is still starting. A socket that cannot be
+set up (another daemon on it, a bad path) is exit 2 with the reason, like a bad config.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
 import signal
 import sys
@@ -23,8 +32,11 @@ import structlog
 
 from avoidd._aio import TaskOwner
 from avoidd.config import ConfigDir, load_config_dir
+from avoidd.control.server import ControlServer
 from avoidd.daemon import Daemon, Notify
 from avoidd.errors import AvoiddError, ConfigDirError, ConfigError
+from avoidd.sdnotify import Notifier
+from avoidd.watchdog import WatchdogPinger
 
 log = structlog.get_logger()
 
@@ -60,19 +72,42 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 async def serve(configs: ConfigDir, *, permitted_gids: tuple[int, ...] = (),
-                notify: Notify | None = None, heartbeat: Callable[[], None] | None = None,
+                notify: Notify | None = None, watchdog: WatchdogPinger | None = None,
                 beside: Sequence[Callable[[Daemon], Coroutine[Any, Any, None]]] = ()) -> int:
-    """Run the daemon until SIGTERM/SIGINT; SIGHUP reloads the fields. Returns the exit status.
+    """Run the daemon and its control socket until SIGTERM/SIGINT; SIGHUP reloads the fields.
+    Returns the exit status; :class:`~avoidd.control.server.ControlSocketError` if the socket
+    cannot be set up.
 
-    ``notify`` and ``heartbeat``: see :class:`~avoidd.daemon.Daemon` (systemd's notify socket
-    and the watchdog pinger plug in here). ``beside``: coroutines run with the daemon,
-    cancelled and awaited before it closes (a test harness that starts a run)."""
+    ``notify`` and ``watchdog`` default to :meth:`Notifier.from_env` and a
+    :class:`WatchdogPinger` on it (module docstring). ``beside``: coroutines run with the
+    daemon, cancelled and awaited before it closes."""
+    with contextlib.ExitStack() as stack:
+        if notify is None or watchdog is None:
+            notifier = stack.enter_context(Notifier.from_env())
+            notify = notifier if notify is None else notify
+            watchdog = WatchdogPinger(notifier) if watchdog is None else watchdog
+        pinger = TaskOwner("watchdog")
+        pinger.spawn(watchdog.run(), "pinger")
+        try:
+            return await _run(configs, permitted_gids, notify, watchdog, beside)
+        finally:
+            await pinger.aclose()
+
+
+async def _run(configs: ConfigDir, permitted_gids: tuple[int, ...], notify: Notify,
+               watchdog: WatchdogPinger,
+               beside: Sequence[Callable[[Daemon], Coroutine[Any, Any, None]]]) -> int:
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     reloads: set[asyncio.Task[bool]] = set()
     extras = TaskOwner("serve")
-
-    async with Daemon(configs, notify=notify, heartbeat=heartbeat) as daemon:
+    service = configs.service.service
+    async with Daemon(configs, notify=notify, watchdog=watchdog) as daemon:
+        server = ControlServer(daemon, path=configs.socket_path(),
+                               socket_group=service.socket_group,
+                               permitted_uids=service.permitted_uids,
+                               permitted_gids=permitted_gids)
+        await server.start()        # ControlSocketError: the daemon closes, exit 2
         for i, job in enumerate(beside):
             extras.spawn(job(daemon), f"beside-{i}")
 
@@ -85,15 +120,6 @@ async def serve(configs: ConfigDir, *, permitted_gids: tuple[int, ...] = (),
             loop.add_signal_handler(sig, stop.set)
         loop.add_signal_handler(signal.SIGHUP, on_hup)
         try:
-            # ---- PLUG-IN POINT (lead): the control socket, started here so that `avoidctl
-            # status` answers while the daemon is still starting; e.g.
-            #     server = ControlServer(daemon, path=configs.socket_path(),
-            #                            socket_group=configs.service.service.socket_group,
-            #                            permitted_uids=configs.service.service.permitted_uids,
-            #                            permitted_gids=permitted_gids)
-            #     await server.start()
-            #     try: await stop.wait()
-            #     finally: await server.aclose()
             await stop.wait()
         finally:
             for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
@@ -103,5 +129,6 @@ async def serve(configs: ConfigDir, *, permitted_gids: tuple[int, ...] = (),
             if reloads:
                 await asyncio.wait(reloads)
             await extras.aclose()
+            await server.aclose()
         log.info("daemon.signal", action="shutting down")
     return 0

@@ -41,7 +41,8 @@ Choices
   :data:`~avoidd.control.api.MOVING_COMMANDS` needs the uid in ``permitted_uids`` or one of the
   groups in ``permitted_gids``; nothing is permitted implicitly, root included (the daemon's
   configuration says who may fly). ``pause`` and ``abort`` are never refused.
-* **The socket file** is bound, chmod 0660 and chowned to ``socket_group`` before ``listen()``,
+* **The socket file** is bound, chmod 0660 and chowned to ``socket_group`` (None or ``""``:
+  not chowned, the group stays the process's) before ``listen()``,
   so no connection arrives while it is still open to the umask's mode. A file already at the
   path is removed only when it is a socket nobody answers on (a daemon that died); a live one
   or a non-socket file makes :meth:`start` fail with :class:`ControlSocketError`. A chown the
@@ -359,7 +360,8 @@ class ControlServer:
         try:
             self._uids = frozenset(_uid(u) for u in self._permitted_users)
             self._gids = frozenset(_gid(g) for g in self._permitted_groups)
-            group = None if self._socket_group is None else _gid(self._socket_group)
+            wanted = self._socket_group
+            group = None if wanted is None or wanted == "" else _gid(wanted)
         except ValueError as err:
             raise ControlSocketError(self.path, str(err)) from None
         self._needs = self._describe_permitted()

@@ -92,6 +92,11 @@ Choices
 * **Shutdown** (cancellation, which the CLI maps SIGTERM/SIGINT to): the pump off and Hold
   if airborne (never left in offboard: the offboard session's exit stops offboard first),
   logged as ``run.shutdown``; ``CancelledError`` is re-raised.
+* **Heartbeat** (``heartbeat``: the flight loop's, for ``avoidd serve``'s systemd watchdog,
+  :mod:`avoidd.watchdog`): called on every turn of the mission monitor and of the pause and
+  blind holds, on every detour setpoint, and every monitor period while take-off and landing
+  wait for PX4. The steps between (preflight, the mission upload, a brake-first stop) are
+  single MAVSDK calls or waits, each with its own timeout, of a few seconds.
 * **Link lost** (MAVSDK ``is_connected`` false): logged as ``run.link_lost`` and nothing more
   is sent. PX4's own failsafes act: NAV_DLL_ACT for the data link (set it on the vehicle;
   avoidd does not), COM_OF_LOSS_T/COM_OBL_RC_ACT if it was in offboard. The simulator
@@ -107,10 +112,10 @@ import hashlib
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Coroutine
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import structlog
 
@@ -126,7 +131,7 @@ from avoidd.flight.avoidance import (
 )
 from avoidd.flight.metrics import FlightMetrics, ObstacleTrack, write_json_atomic
 from avoidd.flight.mission_items import MissionPlan, Waypoint
-from avoidd.flight.state import FlightMode, VehicleState
+from avoidd.flight.state import FlightMode, PositionNed, VehicleState
 from avoidd.flight.vehicle import Vehicle
 from avoidd.planning.coverage import Route, next_item_on_row, plan_route
 from avoidd.planning.detour import warning_distance_m
@@ -134,6 +139,7 @@ from avoidd.planning.geo import LocalFrame
 from avoidd.planning.raster import Circle, inflation_m
 
 log = structlog.get_logger()
+T = TypeVar("T")
 
 PUMP_ON = 1.0
 PUMP_OFF = -1.0
@@ -286,6 +292,10 @@ def rows_completed(route: Route, next_item: int) -> list[int]:
     return [r for r in range(len(route.rows)) if route.items_on_row(r).stop <= next_item]
 
 
+def _no_beat() -> None:
+    pass
+
+
 class SprayRun:
     """One spray run over ``route`` (see the module docstring)."""
 
@@ -294,7 +304,8 @@ class SprayRun:
                  metrics_path: Path | None = None, fresh: bool = False,
                  time_scale: float = 1.0, before_setpoint: SetpointHook | None = None,
                  avoid_from_motion: bool = True,
-                 on_avoid_start: Callable[[tuple[int, ...], str], None] | None = None) -> None:
+                 on_avoid_start: Callable[[tuple[int, ...], str], None] | None = None,
+                 heartbeat: Callable[[], None] | None = None) -> None:
         if not time_scale > 0:
             msg = f"time_scale must be > 0, got {time_scale!r}"
             raise ValueError(msg)
@@ -306,7 +317,9 @@ class SprayRun:
         self._metrics_path = metrics_path
         self._fresh = fresh
         self._time_scale = time_scale
-        self._before_setpoint = before_setpoint
+        self._before_setpoint: SetpointHook | None = self._beating_setpoint
+        self._setpoint_hook = before_setpoint
+        self._beat = heartbeat if heartbeat is not None else _no_beat
         self._from_motion = avoid_from_motion
         self._on_avoid_start = on_avoid_start
         self._trigger: dict[str, float] = {}
@@ -578,7 +591,8 @@ class SprayRun:
         reason = await self._fly_mission()
         if self._state is RunState.MISSION:
             self._enter(RunState.LANDING)
-            await self._v.land(wait=True, wait_disarmed=True, timeout=LAND_TIMEOUT_S)
+            await self._beating(self._v.land(wait=True, wait_disarmed=True,
+                                             timeout=LAND_TIMEOUT_S))
             await self._save_progress()
             self._enter(RunState.DONE, rows_completed=len(self._rows_done()))
             reason = "all rows sprayed, landed"
@@ -657,7 +671,8 @@ class SprayRun:
             await self._v.set_actuator(PUMP_ACTUATOR, PUMP_OFF)
             await self._v.arm()
             self._enter(RunState.TAKEOFF, altitude_m=self._route.items[0].rel_alt_m)
-            await self._v.takeoff(self._route.items[0].rel_alt_m, timeout=TAKEOFF_TIMEOUT_S)
+            await self._beating(self._v.takeoff(self._route.items[0].rel_alt_m,
+                                                timeout=TAKEOFF_TIMEOUT_S))
         else:
             log.info("run.already_airborne", mode=s.flight_mode.value)
         await self._resume_mission_at(self._next, from_restart=True)
@@ -690,6 +705,7 @@ class SprayRun:
         assert plan is not None
         deadline = time.monotonic() + MISSION_TIMEOUT_S
         while True:
+            self._beat()
             s = self._v.state
             if not s.connected:
                 msg = "MAVSDK reports the vehicle disconnected"
@@ -739,6 +755,7 @@ class SprayRun:
         settle = sensing.resume_after_s / self._time_scale
         clear_since: float | None = None
         while True:
+            self._beat()
             now = loop.time()
             if not self._v.state.connected:
                 msg = "MAVSDK reports the vehicle disconnected"
@@ -780,6 +797,7 @@ class SprayRun:
                     next_item=self._next)
         await self._hold_and_pump_off()
         while self._pause_requested:
+            self._beat()
             if not self._v.state.connected:
                 msg = "MAVSDK reports the vehicle disconnected"
                 raise LinkLostError(msg)
@@ -984,6 +1002,25 @@ class SprayRun:
         self._enter(RunState.MISSION, next_item=resumed_at[0], start=record.start,
                     detour_length_m=round(record.flown_length_m, 2))
         return None
+
+    async def _beating_setpoint(self, index: int, target: PositionNed) -> None:
+        """Each detour setpoint beats the heartbeat (module docstring, "Heartbeat")."""
+        self._beat()
+        if self._setpoint_hook is not None:
+            await self._setpoint_hook(index, target)
+
+    async def _beating(self, call: Coroutine[Any, Any, T]) -> T:
+        """Await ``call`` (a PX4 wait with its own timeout), beating every monitor period."""
+        task = asyncio.ensure_future(call)
+        try:
+            while not task.done():
+                self._beat()
+                await asyncio.wait({task}, timeout=MONITOR_PERIOD_S)
+        finally:
+            if not task.done():
+                task.cancel()
+                await asyncio.wait({task})
+        return task.result()
 
     async def _sample(self) -> None:
         """Closest approach to each obstacle and the offset from the row, from telemetry."""

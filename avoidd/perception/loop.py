@@ -35,6 +35,11 @@ sensors' own (:class:`~avoidd.sensors.radar.RadarReader` on the event loop's rea
   return at the radar's 30 m, the one behind another (Scenario C's tree 9 m behind the pole)
   too, and the camera measures each once it is the nearest inside the warning distance.
 
+* **Heartbeat** (``heartbeat``, for the systemd watchdog, :mod:`avoidd.watchdog`): called at
+  the top of every iteration of the processing task, a frame processed or a wait for one timed
+  out. The wait is bounded (``camera_timeout_s``, then the camera's period), so an unplugged
+  camera keeps it beating: a silent sensor is a degraded daemon, not a dead one.
+
 ``aclose()`` cancels and awaits both tasks and ends iteration; it is safe to call twice.
 """
 
@@ -102,6 +107,10 @@ class FusionStats:
         return self.extract_ms_total / self.extracted if self.extracted else 0.0
 
 
+def _no_beat() -> None:
+    pass
+
+
 class FusionLoop:
     """Pairs camera frames with radar frames and extracts obstacles; see the module docstring."""
 
@@ -119,6 +128,7 @@ class FusionLoop:
         camera_fps: float = 30.0,
         queue_size: int = 8,
         clock: Callable[[], float] = time.monotonic,
+        heartbeat: Callable[[], None] | None = None,
     ) -> None:
         self._camera = camera
         self._radar = radar
@@ -131,6 +141,7 @@ class FusionLoop:
         self._radar_only_period_s = 1.0 / camera_fps
         self._contour_params = contour or ContourParams()
         self._clock = clock
+        self._beat = heartbeat if heartbeat is not None else _no_beat
         self._history = RadarHistory(horizon_s=max(1.0, 4 * params.stale_after_s))
         self._queue: DropOldestQueue[Obstacle] = DropOldestQueue(queue_size)
         self._tasks = TaskOwner("fusion")
@@ -219,6 +230,7 @@ class FusionLoop:
 
     async def _process(self) -> None:
         while True:
+            self._beat()
             # Camera silent: wake at its nominal period and range the radar alone.
             timeout = self._camera_timeout_s if self._camera_ok else self._radar_only_period_s
             try:
