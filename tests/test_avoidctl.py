@@ -157,7 +157,7 @@ class TestCommands:
         assert ctl(daemon, "start", FIELD, "--yes") == 0
         for cmd, state in [("pause", "paused"), ("resume", "mission"), ("abort", "held")]:
             assert ctl(daemon, cmd) == 0
-            assert capsys.readouterr().out.strip().endswith(f"{cmd}: {state}")
+            assert capsys.readouterr().out.strip().endswith(f"{cmd}: ok (run {state})")
         assert ctl(daemon, "resume") == 1
         assert ctl(daemon, "start", FIELD, "--yes") == 0
         assert ctl(daemon, "rtl") == 0
@@ -343,9 +343,20 @@ class TestRender:
         assert "Detour    IN PROGRESS around #1 (from motion)" in lines
         assert lines[-4:] == ["Events"] + [
             "  " + time.strftime("%H:%M:%S", time.localtime(e["t"])) + " " + rest for e, rest in
-            zip(EVENTS, ["run.state state=avoiding previous=mission",
+            zip(EVENTS, ["run.state mission->avoiding",
                          "run.obstacle_ahead obstacle=1 row=1 surface_ahead_m=7.84",
                          'sensing.camera_lost reason="camera: no frame for 2.0 s"'], strict=True)]
+
+    def test_screen_leaves_out_item_by_item_events(self) -> None:
+        """Items reached or passed and obstacle refinements (dozens a row in a real run) are
+        not listed on the screen, so the state change stays in view; a pipe gets them all."""
+        noisy = [{"type": "event", "name": name, "t": 1_700_000_003.0 + i, "item": i}
+                 for i, name in enumerate(["run.item_reached", "run.item_passed",
+                                           "run.obstacle_updated"] * 3)]
+        lines = render(_status(), EVENTS[:1] + noisy, 80)
+        events = lines[lines.index("Events") + 1:]
+        assert [line.split()[1:3] for line in events] == [["run.state", "mission->avoiding"]]
+        assert event_line(noisy[0]).split()[1:] == ["run.item_reached", "item=0"]
 
     def test_at_60_columns(self) -> None:
         """At 60 columns the layout stays (same lines), the bar shrinks, long lines are cut."""
@@ -366,7 +377,7 @@ class TestRender:
         lines = render(_status(), EVENTS, 30, height=12)
         assert all(len(line) <= 30 for line in lines)
         assert len(lines) == 12
-        assert lines[-2:] == ["Events", fit("  " + event_text(EVENTS[-1]), 30)]
+        assert lines[-2:] == ["Events", fit("  " + event_text(EVENTS[-1], compact=True), 30)]
 
     def test_bar_moves(self) -> None:
         """The bar fills as the run advances."""

@@ -12,3 +12,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run_program("avoidctl", "Operator and bring-up tools for avoidd.",
                        [operator, validate, importer, radar, camera, calibrate, detect,
                         braketest], argv)
+
+
+if __name__ == "__main__":      # python -m avoidd.cli.ctl, as the tests run it
+    import sys
+
+    sys.exit(main())

@@ -251,8 +251,11 @@ def run_simple(args: argparse.Namespace) -> int:
     name: str = args.command_name
     code, result = _call(args, name)
     if code == EXIT_OK:
-        detail = result.get("message") or result.get("state") or "ok"
-        print(f"{name}: {detail}")
+        # The daemon's reply: what it did ("holding", "aborted by the operator", "pump off,
+        # PX4 Return") and the run's state when it replied (a pause takes effect a moment later).
+        detail = result.get("message") or result.get("action") or "ok"
+        state = result.get("state")
+        print(f"{name}: {detail}" + (f" (run {state})" if state else ""))
     return code
 
 

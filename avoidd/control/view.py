@@ -11,7 +11,12 @@ Choices
 * **Never wraps**: every line is cut to ``width`` (the last kept character becomes ``~``),
   so a narrow terminal loses the ends of lines, not the layout. The bar shrinks with the width.
 * **Events** are shown generically (time, name, every other field as ``key=value``), so a new
-  event the daemon publishes shows without a change here. The panel itself comes from the
+  event the daemon publishes shows without a change here. The screen leaves out the ones that
+  come by the dozen and say nothing the panel does not (:data:`SCREEN_QUIET`: each item
+  reached or passed, each refinement of an obstacle's estimate) — watched in a real run, they
+  pushed the detour and the state changes off the 24-line screen within seconds — and writes a
+  state change as ``run.state mission->avoiding ...``; the line mode prints every event as
+  it came (``key=value``, for grep). The panel itself comes from the
   status snapshot, except "nearest": the status has no vehicle position, so the latest
   ``run.obstacle_ahead`` event (``obstacle``: its index, ``surface_ahead_m``) gives the
   nearest obstacle ahead on the row; without one the panel lists the obstacles' positions.
@@ -28,6 +33,8 @@ from avoidd.control.api import RunStatus, Status
 
 #: Events the screen lists when no height is given.
 EVENTS_SHOWN = 6
+#: Events the screen does not list (module docstring); the line mode prints them.
+SCREEN_QUIET = frozenset({"run.item_reached", "run.item_passed", "run.obstacle_updated"})
 _LABEL = 9          # width of the left column ("Obstacles")
 _ENDED = {"done", "held", "stopped", "link_lost"}
 
@@ -177,10 +184,12 @@ def render(status: Status, events: Sequence[Mapping[str, Any]], width: int, *,
     lines += [_row("Problem", p) for p in status["problems"] if p]
     lines += _run_lines(status["run"], status, width, events)
     room = EVENTS_SHOWN if height is None else max(height - len(lines) - 1, 0)
-    shown = [e for e in events if e.get("type", "event") == "event"][-room:] if room else []
+    listed = [e for e in events
+              if e.get("type", "event") == "event" and e.get("name") not in SCREEN_QUIET]
+    shown = listed[-room:] if room else []
     if shown:
         lines.append("Events")
-        lines += ["  " + event_text(e, stamp=clock) for e in shown]
+        lines += ["  " + event_text(e, stamp=clock, compact=True) for e in shown]
     if height is not None:
         lines = lines[:height]
     return [fit(line, width) for line in lines]
@@ -194,13 +203,19 @@ def _value(value: Any) -> str:
     return json.dumps(value, separators=(",", ":"), default=str)
 
 
-def event_text(event: Mapping[str, Any], *, stamp: Any = clock) -> str:
-    """``TIME NAME key=value ...`` for an event line."""
+def event_text(event: Mapping[str, Any], *, stamp: Any = clock, compact: bool = False) -> str:
+    """``TIME NAME key=value ...`` for an event line; ``compact`` (the screen) writes a
+    ``run.state`` as ``PREVIOUS->STATE key=value ...``."""
     t = event.get("t")
     when = stamp(t) if isinstance(t, (int, float)) else "--:--:--"
-    fields = " ".join(f"{k}={_value(v)}" for k, v in event.items()
-                      if k not in {"type", "name", "t"})
-    return f"{when} {event.get('name', '?')} {fields}".rstrip()
+    skip = {"type", "name", "t"}
+    head = ""
+    if compact and event.get("name") == "run.state" and "state" in event:
+        previous = event.get("previous")
+        head = f"{previous}->{event['state']} " if previous else f"{event['state']} "
+        skip |= {"state", "previous"}
+    fields = " ".join(f"{k}={_value(v)}" for k, v in event.items() if k not in skip)
+    return f"{when} {event.get('name', '?')} {head}{fields}".rstrip()
 
 
 def _iso(t: float) -> str:
@@ -241,4 +256,5 @@ def event_line(line: Mapping[str, Any]) -> str:
     return event_text(line, stamp=_iso)
 
 
-__all__ = ["bar", "event_line", "event_text", "fit", "render", "status_summary"]
+__all__ = ["SCREEN_QUIET", "bar", "event_line", "event_text", "fit", "render",
+           "status_summary"]
