@@ -530,6 +530,7 @@ class Daemon:
         self._watch.dirty = True
         log.info("daemon.ready", fields=sorted(self._fields),
                  interrupted=[i["summary"] for i in self._interrupted()])
+        self._tick(time.monotonic())    # the status says ready (STATUS= too) before READY=1
         self.notify.ready()
 
     async def wait_up(self) -> None:

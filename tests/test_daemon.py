@@ -1,10 +1,12 @@
 """avoidd.daemon (``avoidd serve``) and SprayRun's operator commands, against the simulated
 world (its radar on a pty, its camera over MJPEG, the vehicle over MAVLink with the real MAVSDK).
 
-Pure parts first (the config directory, the status numbers), then flights on a two-row strip at
-3× with the Daemon's Controller methods called in-process (there is no socket on this branch),
-then ``avoidd serve`` as a process for SIGKILL, SIGTERM and SIGHUP. The truth (modes, the
-track, items reached) is the simulator's status file.
+Pure parts first (the config directory, the status numbers), then the Daemon in-process for
+what the operator flights do not reach (a missing vehicle, the radar unplugged), SprayRun's rtl
+and land at 10×, and ``avoidd serve`` as a process for SIGTERM during a run. The operator's
+flights through the socket with ``avoidctl`` (start, watch, pause, resume, abort in a detour,
+SIGKILL and resume, SIGHUP, systemd notify) are tests/test_operator_e2e.py. The truth (modes,
+the track, items reached) is the simulator's status file.
 """
 
 from __future__ import annotations
@@ -14,17 +16,16 @@ import json
 import math
 import os
 import shutil
-import signal
 import subprocess
 import sys
-from collections.abc import AsyncIterator, Callable, Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-import pytest_asyncio
 
-from avoidd.bench.flight import place, strip_field
+from avoidd.bench.flight import strip_field
 from avoidd.config import FieldConfig, load_config_dir, load_vehicle
 from avoidd.config.writer import to_toml
 from avoidd.control.api import CommandError, ErrorCode
@@ -46,16 +47,16 @@ from avoidd.flight.spray_run import (
     plan_spray_route,
     route_fingerprint,
 )
+from sitl.operator import serve_command, write_service_dir
 from sitl.vehicle.harness import SimVehicle
 from tests.conftest import ROOT, field_toml, world_sim
+from tests.control_stub import socket_dir
 
 SPEED = 3.0
 HOME = (32.1991944, 119.5026717)
 VEHICLE = load_vehicle(ROOT / "configs" / "vehicle.toml")
 #: Two 36 m rows at 2 m/s (≈ 35 s of wall time at 3× from take-off to landing).
 STRIP = strip_field(*HOME, speed_mps=2.0, length_m=36.0, name="daemon strip")
-#: The closed-loop tests' 60 m strip, for the pole on row 0 (detour ≈ 13 s of wall time in).
-POLE_STRIP = strip_field(*HOME, speed_mps=2.0, length_m=60.0, name="pole strip")
 
 
 def write_config_dir(folder: Path, vehicle_file: Path, url: str,
@@ -105,26 +106,6 @@ class Collector:
         self._sub.close()
         await self._task
         assert not self._sub.overflowed
-
-
-@pytest_asyncio.fixture
-async def ready_daemon(tmp_path: Path) -> AsyncIterator[tuple[Daemon, SimVehicle, Collector]]:
-    """A ready daemon on the world (nothing in the way) with the strip as field ``strip``."""
-    with world_sim(tmp_path, speed_factor=SPEED, seed=5, home=(*HOME, 20.0)) as (sim, vf):
-        etc = write_config_dir(tmp_path, vf, sim.url, {"strip": STRIP})
-        daemon = Daemon(load_config_dir(etc))
-        events = Collector(daemon)
-        async with daemon:
-            await wait_until(lambda: daemon.phase() is Phase.READY, 40.0, "ready")
-            yield daemon, sim, events
-        await events.aclose()
-
-
-async def finished(daemon: Daemon, timeout: float = 80.0) -> None:
-    active = daemon.active
-    assert active is not None
-    assert active.task is not None
-    await asyncio.wait_for(asyncio.wait({active.task}), timeout)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -279,130 +260,6 @@ class TestDaemonFlights:
             assert "daemon.degraded" in names
             assert names.index("daemon.sensor_back") > names.index("daemon.sensor_lost")
 
-    async def test_start_flies_to_completion(
-            self, ready_daemon: tuple[Daemon, SimVehicle, Collector]) -> None:
-        """Start order logged; check; start → the run flies, a second start is refused (busy),
-        an unknown field not found; done, both rows, landed; status and fields say so."""
-        daemon, sim, events = ready_daemon
-        names = events.names()
-        order = ["daemon.configs_valid", "daemon.sensors_opened", "daemon.vehicle_connected",
-                 "daemon.sensors_delivering", "daemon.ready"]
-        assert [n for n in names if n in order] == order
-        check = await daemon.check("strip")
-        assert check["ok"], check["problems"]
-        assert check["route"]["rows"] == 2
-        assert check["vehicle"]["takeoff_distance_m"] < 2.0
-        reply = await daemon.start("strip", "auto")
-        assert reply["state"] != "preflight"
-        with pytest.raises(CommandError) as busy:
-            await daemon.start("strip", "fresh")
-        assert busy.value.code is ErrorCode.BUSY
-        with pytest.raises(CommandError) as missing:
-            await daemon.start("nowhere", "auto")
-        assert missing.value.code is ErrorCode.NOT_FOUND
-        await wait_until(lambda: (daemon.status_now()["run"] or {}).get("row") == 0, 30.0,
-                         "spraying row 0")
-        status = await daemon.status()
-        run = status["run"]
-        assert run is not None
-        assert run["speed_mps"] is not None
-        assert run["alt_m"] is not None
-        await finished(daemon)
-        status = await daemon.status()
-        run = status["run"]
-        assert run is not None
-        assert (run["state"], run["rows_completed"]) == ("done", [0, 1])
-        assert run["sprayed_m2"] == pytest.approx(run["area_m2"], rel=0.01)
-        assert status["interrupted"] == []
-        (entry,) = await daemon.fields()
-        assert entry["progress"] == "done"
-        await sim.wait_for_async(lambda s: not s["armed"], 10.0, "disarmed")
-        states = [e["state"] for e in events.events("run.state")]
-        assert states[-2:] == ["landing", "done"]
-        assert events.events("run.row_completed")
-        assert any(line["type"] == "status" for line in events.lines)
-
-    async def test_pause_holds_and_resume_completes(
-            self, ready_daemon: tuple[Daemon, SimVehicle, Collector]) -> None:
-        """Pause on row 0: PX4 Hold, hovering, pump off, status paused; resume: the mission
-        goes on at the next item and the run completes both rows."""
-        daemon, sim, events = ready_daemon
-        await daemon.start("strip", "auto")
-        await wait_until(lambda: (daemon.status_now()["run"] or {}).get("row") == 0, 30.0,
-                         "spraying row 0")
-        await asyncio.sleep(1.0)
-        reply = await daemon.pause()
-        assert reply["action"] == "holding"
-        state = await sim.wait_for_async(lambda s: s["nav_state"] == "AUTO_LOITER", 2.0, "hold")
-        assert state["landed_state"] == "IN_AIR"
-        await asyncio.sleep(2.5)  # 7.5 s simulated: braked to a stop (PX4's slow tail)
-        first = sim.state()["position_ned"]
-        await asyncio.sleep(1.0)
-        later = sim.state()
-        assert math.dist(first[:2], later["position_ned"][:2]) < 0.6  # hovering
-        assert later["nav_state"] == "AUTO_LOITER"
-        assert later["actuators"][0] == -1.0  # pump off
-        assert daemon.status_now()["run"]["state"] == "paused"  # type: ignore[index]
-        with pytest.raises(CommandError):
-            await daemon.start("strip", "fresh")
-        reply = await daemon.resume()
-        assert reply["action"] == "resuming the mission"
-        await sim.wait_for_async(lambda s: s["nav_state"] == "AUTO_MISSION", 2.0, "mission")
-        await finished(daemon)
-        active = daemon.active
-        assert active is not None
-        assert active.result is not None
-        assert active.result.state is RunState.DONE
-        assert active.result.rows_completed == [0, 1]
-        assert len(active.result.metrics["pauses"]) == 1
-        states = [e["state"] for e in events.events("run.state")]
-        assert states[states.index("paused") + 1] == "mission"
-
-    async def test_abort_during_a_detour_holds_at_once(self, tmp_path: Path) -> None:
-        """A pole on row 0, found by the sensors: during the detour (offboard) abort → PX4 Hold
-        within a second of wall time, the run ends held "aborted by the operator", the
-        progress kept (status: interrupted); then land, without a run, lands it."""
-        route = plan_spray_route(POLE_STRIP, VEHICLE)
-        (pole,) = place(route, ((25.0, 0.0, 0.3),))
-        scene = ('kind = "scene"\nname = "pole"\n[[pole]]\nname = "pole"\n'
-                 f"north_m = {pole.north}\neast_m = {pole.east}\ndiameter_m = 0.3\n")
-        with world_sim(tmp_path, scene_text=scene, speed_factor=SPEED, seed=3,
-                       home=(*HOME, 20.0)) as (sim, vf):
-            etc = write_config_dir(tmp_path, vf, sim.url, {"poles": POLE_STRIP})
-            async with Daemon(load_config_dir(etc)) as daemon:
-                await wait_until(lambda: daemon.phase() is Phase.READY, 40.0, "ready")
-                await daemon.start("poles", "auto")
-                await wait_until(lambda: daemon.status_now()["run"]["detour"] is not None  # type: ignore[index]
-                                 and sim.state()["nav_state"] == "OFFBOARD", 60.0,
-                                 "the detour in offboard")
-                status = daemon.status_now()
-                assert status["run"] is not None
-                assert status["run"]["obstacles"]
-                loop = asyncio.get_running_loop()
-                t0 = loop.time()
-                reply = await daemon.abort()
-                await sim.wait_for_async(lambda s: s["nav_state"] == "AUTO_LOITER", 1.0, "hold")
-                assert loop.time() - t0 < 1.0 + 0.2  # the status file trails by ≤ 0.1 s
-                assert reply["state"] == "held"
-                assert reply["action"] == "aborted by the operator"
-                active = daemon.active
-                assert active is not None
-                assert active.result is not None
-                assert active.result.state is RunState.HELD
-                status = await daemon.status()
-                (interrupted,) = status["interrupted"]
-                assert interrupted["summary"] == "field poles: interrupted at row 1 of 2"
-                saved = load_progress(daemon.progress_path("poles"))
-                assert saved is not None
-                assert 0 < saved.next_item < saved.items_total
-                await asyncio.sleep(0.5)  # 1.5 s simulated: no offboard failsafe, still Hold
-                assert sim.state()["nav_state"] == "AUTO_LOITER"
-                assert not [e for e in sim.events("failsafe") if e["reason"] == "offboard_loss"]
-                landing = await daemon.land()
-                assert landing["action"] == "pump off, PX4 Land"
-                await sim.wait_for_async(lambda s: s["landed"], 30.0, "landed")
-
-
 # ---------------------------------------------------------------------------------------------
 # SprayRun's rtl and land against the simulated vehicle (no sensors: 10×)
 # ---------------------------------------------------------------------------------------------
@@ -480,120 +337,48 @@ def _log_events(path: Path, name: str) -> list[dict[str, Any]]:
     return out
 
 
-async def _serve_process(etc: Path, field: str, mode: str, log_path: Path
-                         ) -> asyncio.subprocess.Process:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    with log_path.open("wb") as out:
-        return await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "tests.daemon_harness", str(etc), field, mode, cwd=ROOT,
-            env=env, stdout=out, stderr=out)
-
-
 @pytest.mark.flight
-@pytest.mark.asyncio
-@pytest.mark.timeout(170)
+@pytest.mark.timeout(120)
 class TestServeProcess:
-    async def test_sigkill_mid_run_then_resume_only_when_told(self, tmp_path: Path) -> None:
-        """SIGKILL after row 0: a new daemon reports "interrupted at row 2 of 2", refuses a
-        plain start, and ``start resume`` sprays row 1 only, from the air (no take-off)."""
-        route = plan_spray_route(STRIP, VEHICLE)
-        row0_end = route.items_on_row(0).stop - 1
-        with world_sim(tmp_path, speed_factor=SPEED, seed=5, home=(*HOME, 20.0)) as (sim, vf):
-            etc = write_config_dir(tmp_path, vf, sim.url, {"strip": STRIP})
-            progress = tmp_path / "state" / "progress" / "strip.json"
-            proc = await _serve_process(etc, "strip", "auto", tmp_path / "serve.log")
-            try:
-                loop = asyncio.get_running_loop()
-                deadline = loop.time() + 60.0
-                while True:
-                    saved = load_progress(progress) if progress.exists() else None
-                    if saved is not None and saved.next_item > row0_end + 1:
-                        break
-                    assert proc.returncode is None, (tmp_path / "serve.log").read_text()[-3000:]
-                    assert loop.time() < deadline, "row 0 not completed"
-                    await asyncio.sleep(0.05)
-                proc.kill()
-                await proc.wait()
-            finally:
-                if proc.returncode is None:
-                    proc.kill()
-                    await proc.wait()
-            assert sim.state()["landed_state"] == "IN_AIR"
-            daemon = Daemon(load_config_dir(etc))
-            events = Collector(daemon)
-            async with daemon:
-                status = await daemon.status()
-                (interrupted,) = status["interrupted"]
-                assert interrupted["summary"] == "field strip: interrupted at row 2 of 2"
-                await wait_until(lambda: daemon.phase() is Phase.READY, 40.0, "ready")
-                with pytest.raises(CommandError) as refused:
-                    await daemon.start("strip", "auto")
-                assert refused.value.code is ErrorCode.REFUSED
-                assert "--resume" in refused.value.message
-                assert "interrupted at row 2 of 2" in refused.value.message
-                reply = await daemon.start("strip", "resume")
-                assert reply["rows_completed"] == [0]
-                await finished(daemon)
-                active = daemon.active
-                assert active is not None
-                assert active.result is not None
-                assert active.result.state is RunState.DONE, active.result.reason
-                assert active.result.rows_completed == [0, 1]
-                assert (await daemon.status())["interrupted"] == []
-            await events.aclose()
-            states = [e["state"] for e in events.events("run.state")]
-            assert "takeoff" not in states  # resumed in the air
-            assert events.events("run.progress_resumed")
-
-    async def test_sighup_refused_during_a_run_and_sigterm_holds(self, tmp_path: Path) -> None:
-        """SIGHUP mid-run: refused and logged; SIGTERM: Hold in the air, pump off, exit 0.
-        SIGHUP with no run: the field files are re-read and a new one is reported."""
-        with world_sim(tmp_path, speed_factor=SPEED, seed=5, home=(*HOME, 20.0)) as (sim, vf):
-            etc = write_config_dir(tmp_path, vf, sim.url, {"strip": STRIP})
+    def test_sigterm_mid_run_holds_and_exits_0(self, tmp_path: Path) -> None:
+        """``avoidd serve`` with a run flying (started with ``avoidctl start``): SIGTERM →
+        the run holds in the air, pump off, exit 0. (The operator flights, SIGKILL and
+        SIGHUP: tests/test_operator_e2e.py.)"""
+        with socket_dir() as sdir, world_sim(tmp_path, speed_factor=SPEED, seed=5,
+                                             home=(*HOME, 20.0)) as (sim, vf):
+            socket = sdir / "c.sock"
+            etc = write_service_dir(tmp_path, vf, sim.url, {"strip": STRIP}, socket=socket,
+                                    time_scale=SPEED, permitted_uids=[os.getuid()])
             log_path = tmp_path / "serve.log"
-            proc = await _serve_process(etc, "strip", "auto", log_path)
+            env = {**os.environ, "PYTHONPATH": str(ROOT)}
+            with log_path.open("wb") as out:
+                proc = subprocess.Popen(serve_command(etc), env=env, stdout=out, stderr=out)
             try:
-                await wait_until(lambda: bool(_log_events(log_path, "harness.started")), 60.0,
-                                 "the run started")
-                await wait_until(lambda: sim.state()["nav_state"] == "AUTO_MISSION", 30.0,
-                                 "mission")
-                proc.send_signal(signal.SIGHUP)
-                await wait_until(lambda: bool(_log_events(log_path, "daemon.reload_refused")),
-                                 5.0, "reload refused")
+                ctl = [sys.executable, "-m", "avoidd.cli.ctl", "start", "strip", "--yes",
+                       "--socket", str(socket)]
+                deadline = time.monotonic() + 60.0
+                while not log_events_ready(log_path):
+                    assert proc.poll() is None, log_path.read_text()[-3000:]
+                    assert time.monotonic() < deadline, "not ready"
+                    time.sleep(0.2)
+                started = subprocess.run(ctl, capture_output=True, text=True, env=env,
+                                         timeout=60, check=False)
+                assert started.returncode == 0, started.stderr
+                sim.wait_for(lambda s: s["nav_state"] == "AUTO_MISSION", 30.0, "mission")
                 proc.terminate()
-                code = await asyncio.wait_for(proc.wait(), 30.0)
+                code = proc.wait(30)
             finally:
-                if proc.returncode is None:
+                if proc.poll() is None:
                     proc.kill()
-                    await proc.wait()
+                    proc.wait()
             assert code == 0, log_path.read_text()[-3000:]
             (shutdown,) = _log_events(log_path, "run.shutdown")
             assert shutdown["action"] == "hold"
-            state = await sim.wait_for_async(lambda s: s["nav_state"] == "AUTO_LOITER", 2.0,
-                                             "hold")
+            state = sim.wait_for(lambda s: s["nav_state"] == "AUTO_LOITER", 2.0, "hold")
             assert state["landed_state"] == "IN_AIR"
             assert state["actuators"][0] == -1.0
             assert _log_events(log_path, "daemon.stopped")
 
-            # No run: SIGHUP re-reads the fields (a new file appears), SIGTERM holds too.
-            log2 = tmp_path / "serve2.log"
-            proc = await _serve_process(etc, "nowhere", "auto", log2)
-            try:
-                await wait_until(lambda: bool(_log_events(log2, "harness.refused")), 60.0,
-                                 "ready (the harness' start refused)")
-                (etc / "fields" / "second.toml").write_text(
-                    to_toml(STRIP.model_copy(update={"name": "second"})), encoding="utf-8")
-                proc.send_signal(signal.SIGHUP)
-                await wait_until(lambda: bool(_log_events(log2, "daemon.fields_reloaded")), 5.0,
-                                 "reloaded")
-                proc.terminate()
-                code = await asyncio.wait_for(proc.wait(), 30.0)
-            finally:
-                if proc.returncode is None:
-                    proc.kill()
-                    await proc.wait()
-            assert code == 0
-            (reloaded,) = _log_events(log2, "daemon.fields_reloaded")
-            assert reloaded["added"] == ["second"]
-            (held,) = _log_events(log2, "daemon.hold")
-            assert held["reason"] == "shutdown"
+
+def log_events_ready(path: Path) -> bool:
+    return path.exists() and bool(_log_events(path, "daemon.ready"))

@@ -96,6 +96,13 @@ def status(socket: Path) -> dict[str, Any]:
     return asyncio.run(ask())
 
 
+def request(socket: Path, cmd: str, **args: Any) -> dict[str, Any]:
+    async def ask() -> dict[str, Any]:
+        async with await ControlClient.connect(socket) as client:
+            return await client.request(cmd, **args)
+    return asyncio.run(ask())
+
+
 def run_of(socket: Path) -> dict[str, Any]:
     return status(socket)["run"] or {}
 
@@ -281,14 +288,17 @@ class TestOperatorFlight:
                 if terminal is not None:
                     terminal.close()
 
-            # SIGHUP with no run: RELOADING=1, then READY=1 again.
+            # SIGHUP with no run: a new field file read; RELOADING=1, then READY=1 again.
+            (etc / "fields" / "second.toml").write_text(
+                (etc / "fields" / f"{FIELD_STEM}.toml").read_text(), encoding="utf-8")
             n = len(rx.messages)
             serve.proc.send_signal(signal.SIGHUP)
             reloading = wait_until(lambda: [m for m in rx.messages[n:]
                                             if "RELOADING" in m.fields], 10.0, "RELOADING")
             wait_until(lambda: [m for m in rx.messages[n:] if m.fields.get("READY") == "1"
                                 and m.t >= reloading[0].t], 10.0, "READY after the reload")
-            assert log_events(log, "daemon.fields_reloaded")
+            (reloaded,) = log_events(log, "daemon.fields_reloaded")
+            assert reloaded["added"] == ["second"]
 
             # Wedged (SIGSTOP: the event loop does not turn): the pings stop; back: they resume.
             wait_until(lambda: rx.having("WATCHDOG")[-1].t > time.monotonic() - 1.5, 5.0,
@@ -309,11 +319,14 @@ class TestOperatorFlight:
         assert watch.wait(20) == 1      # the daemon closed the stream
         self._check_watch_lines(watch_out.read_text())
         if terminal is not None:
-            start, detour, row1 = terminal.screens[:3]
-            assert 0 < bar_fill(start) < bar_fill(detour) < bar_fill(row1)
+            start, detour, row1, done = terminal.screens
+            assert bar_fill(start) < bar_fill(detour) < bar_fill(row1) < bar_fill(done)
 
     def _fly(self, sim: Any, socket: Path, serve: Serve, rx: NotifyReceiver,
              terminal: Terminal | None, tmp_path: Path) -> None:
+        check = request(socket, "check", field=FIELD_STEM)
+        assert check["ok"], check["problems"]
+        assert check["vehicle"]["takeoff_distance_m"] < 2.0
         started = ctl(socket, "start", FIELD_STEM, "--yes")
         assert started.returncode == 0, started.stderr
         assert "route: 2 rows" in started.stdout
@@ -342,7 +355,9 @@ class TestOperatorFlight:
             assert any(line.startswith("Detour    IN PROGRESS around #0") for line in screen)
 
         pause = Primed(socket, "pause")
-        wait_until(lambda: run_of(socket).get("row") == 1, 60.0, "spraying row 1")
+        row1 = wait_until(lambda: (r := run_of(socket)).get("row") == 1 and r, 60.0, "row 1")
+        assert row1["speed_mps"] is not None
+        assert row1["alt_m"] is not None
         if terminal is not None:
             terminal.capture("row 2 of 2")
         code, out, err = pause.go()

@@ -158,6 +158,11 @@ class TestUnitSettings:
         assert value(unit, "Service", "ExecReload") == "/bin/kill -HUP $MAINPID"
         assert "PYTHONFAULTHANDLER=1" in values(unit, "Service", "Environment")
 
+    def test_no_start_timeout(self, unit: Unit) -> None:
+        """A flight controller powered later must not get the daemon killed in a restart loop
+        (the watchdog covers a wedged start; systemd/README.md)."""
+        assert value(unit, "Service", "TimeoutStartSec") == "infinity"
+
     def test_execstart_runs_serve_on_etc_avoidd(self, unit: Unit) -> None:
         argv = shlex.split(value(unit, "Service", "ExecStart"))
         assert argv[0] == INSTALLED_BINARY
@@ -203,13 +208,9 @@ class TestUnitSettings:
 
 class TestExecStartAgainstTheCli:
     def test_the_cli_accepts_the_command_line(self, unit: Unit) -> None:
-        """Once ``avoidd serve`` is on the branch, the unit's arguments parse (``--help`` after
-        them: parsed, then exits 0 without starting)."""
+        """The unit's arguments parse with the real CLI (``--help`` after them: parsed, then
+        exits 0 without starting)."""
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        top = subprocess.run([sys.executable, "-m", "avoidd", "--help"], capture_output=True,
-                             text=True, timeout=60, env=env, check=True)
-        if "serve" not in top.stdout:
-            pytest.skip("`avoidd serve` is not on this branch yet")
         argv = shlex.split(value(unit, "Service", "ExecStart"))[1:]
         result = subprocess.run([sys.executable, "-m", "avoidd", *argv, "--help"],
                                 capture_output=True, text=True, timeout=60, env=env,
@@ -339,6 +340,8 @@ class TestServiceConfig:
             "permitted_uids": [],
             "permitted_groups": ["avoidd"],
             "state_dir": "/var/lib/avoidd",
+            "connect_timeout_s": 30.0,
+            "retry_s": 5.0,
         }
 
     def test_matches_the_unit(self, unit: Unit) -> None:
