@@ -117,15 +117,14 @@ class TestProgressAndMission:
         assert load_progress(tmp_path / "absent.json") is None
 
     def test_cli_exit_codes(self) -> None:
-        """0 done; 3 held or link lost (systemd does not restart); 1 stopped."""
+        """``avoidd run``: 0 done; 3 held or link lost; 1 stopped. (The unit runs ``avoidd
+        serve`` now, whose only start failure is exit 2: tests/test_systemd_unit.py.)"""
         from avoidd.cli.run import EXIT_OPERATOR, exit_code
         from avoidd.flight.spray_run import RunResult
         codes = {state: exit_code(RunResult(state, "", [])) for state in
                  (RunState.DONE, RunState.HELD, RunState.LINK_LOST, RunState.STOPPED)}
         assert codes == {RunState.DONE: 0, RunState.HELD: EXIT_OPERATOR,
                          RunState.LINK_LOST: EXIT_OPERATOR, RunState.STOPPED: 1}
-        unit = (ROOT / "systemd" / "avoidd.service").read_text(encoding="utf-8")
-        assert f"RestartPreventExitStatus={EXIT_OPERATOR}" in unit
 
     def test_warning_distance_grows_with_speed(self) -> None:
         """v·t + d_stop(v) + r, floored at the configured minimum; t scaled by the sim factor.
