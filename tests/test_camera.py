@@ -194,8 +194,8 @@ class TestRawMjpeg:
 
     @pytest.mark.asyncio
     async def test_contour_image_is_the_luma(self, video: Path) -> None:
-        """contour_image() decodes the luma only, once, as three equal channels whose Eq. 5 grey
-        is what the colour image gives; a decoded frame gives its image."""
+        """contour_image() decodes the luma only, once, as one grey plane that is the Eq. 5
+        grey of the colour image; a decoded frame gives its image."""
         async with Camera(str(video), max_fps=100.0) as cam:
             frames = await take(cam, 4)
         f = frames[-1]
@@ -203,15 +203,53 @@ class TestRawMjpeg:
         assert f.contour_image() is grey
         assert f.decodes == 1
         assert not f.decoded
-        assert grey.shape == (H, W, 3)
+        assert grey.shape == (H, W)
+        assert grey.dtype == np.uint8
         assert not grey.flags.writeable
-        assert (grey[..., 0] == grey[..., 1]).all()
-        assert (grey[..., 1] == grey[..., 2]).all()
         colour = f.image  # asked for afterwards: the colour is decoded too
         assert f.decodes == 2
         eq5 = cv2.transform(colour, np.array([[0.114, 0.587, 0.299]], np.float32))
-        assert np.abs(eq5.astype(int) - grey[..., 0]).max() <= 1
+        assert np.abs(eq5.astype(int) - grey).max() <= 1
         assert f.contour_image() is colour
+
+    def test_reduced_luma_is_the_block_mean(self) -> None:
+        """contour_image(2) and (4) decode the luma at half and a quarter of each side (rounded
+        up), once each, close to the mean of each block of the full-resolution luma."""
+        rng = np.random.default_rng(3)
+        u, v = np.meshgrid(np.arange(130), np.arange(97))
+        image = np.clip(np.stack([u, v, u + v], axis=-1) + rng.normal(0, 2, (97, 130, 3)), 0,
+                        255).astype(np.uint8)
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        assert ok
+        frame = CameraFrame(1.0, 1, jpeg=buf.reshape(-1))
+        full = frame.contour_image().astype(np.float64)
+        for r, decodes in ((2, 2), (4, 3)):
+            reduced = frame.contour_image(r)
+            assert frame.contour_image(r) is reduced
+            assert frame.decodes == decodes
+            assert reduced.shape == (-(-97 // r), -(-130 // r))
+            assert not reduced.flags.writeable
+            whole = full[:97 // r * r, :130 // r * r]
+            mean = whole.reshape(97 // r, r, 130 // r, r).mean(axis=(1, 3))
+            assert np.abs(reduced[:97 // r, :130 // r] - mean).mean() < 1.5
+        assert not frame.decoded
+
+    def test_reduced_grey_of_a_decoded_frame(self) -> None:
+        """A decoded frame's reduced grey is its Eq. 5 grey averaged over whole blocks, the
+        last partial block by its replicated edge; a reduction that is not 1, 2, 4, 8 is a
+        ValueError."""
+        rng = np.random.default_rng(4)
+        image = rng.integers(0, 256, (9, 11, 3), dtype=np.uint8)
+        frame = CameraFrame(1.0, 1, image)
+        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY).astype(np.float64)
+        reduced = frame.contour_image(2)
+        assert reduced.shape == (5, 6)
+        assert frame.decodes == 0
+        assert reduced[0, 0] == pytest.approx(grey[0:2, 0:2].mean(), abs=0.51)
+        assert reduced[4, 5] == pytest.approx(grey[8, 10], abs=0.51)  # edge, replicated
+        assert reduced[4, 0] == pytest.approx(grey[8, 0:2].mean(), abs=0.51)
+        with pytest.raises(ValueError, match="reduction must be one of"):
+            frame.contour_image(3)
 
     @pytest.mark.asyncio
     @pytest.mark.parametrize("fourcc", ["mp4v", "XVID"])

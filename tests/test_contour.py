@@ -23,8 +23,16 @@ from avoidd.perception.contour import (
     extract_obstacle,
     find_contour,
     grayscale,
+    reduction_for,
 )
-from avoidd.perception.projection import Extrinsics, project, radar_to_cartesian, scale_camera
+from avoidd.perception.projection import (
+    Extrinsics,
+    project,
+    radar_to_cartesian,
+    reduce_camera,
+    scale_camera,
+)
+from avoidd.sensors.camera import CameraFrame
 from tests.conftest import shared_path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -127,6 +135,102 @@ class TestGrayscale:
         """A single-channel image is a ValueError, not a silent misreading."""
         with pytest.raises(ValueError, match="BGR uint8"):
             grayscale(np.zeros((4, 4), dtype=np.uint8))
+
+    def test_extraction_takes_the_grey(self) -> None:
+        """Extraction of the Eq. 5 grey (a JPEG's luma) is extraction of the colour image;
+        other shapes and types are refused."""
+        sc = scene(4.0, seed=3)
+        colour = extract_obstacle(sc.image, 4.0, 0.0, extrinsics=EXT, camera=CAMERA,
+                                  params=PARAMS)
+        grey = extract_obstacle(grayscale(sc.image), 4.0, 0.0, extrinsics=EXT, camera=CAMERA,
+                                params=PARAMS)
+        assert grey == colour
+        with pytest.raises(ValueError, match=r"BGR \(H, W, 3\) or grey \(H, W\) uint8"):
+            extract_obstacle(np.zeros((CAMERA.height, CAMERA.width, 4), np.uint8), 4.0, 0.0,
+                             extrinsics=EXT, camera=CAMERA, params=PARAMS)
+
+
+class TestReduced:
+    def test_params_scaled(self) -> None:
+        """Half size: the kernels to the nearest odd size of at least 3, the minimum height
+        rounded up; grey levels, metres and angles kept; 1 is the parameters themselves."""
+        half = PARAMS.reduced(2)
+        assert half.blur_ksize == 3
+        assert half.close_kernel_wh == (3, 7)
+        assert half.min_height_px == 5
+        assert (half.canny_low, half.canny_high) == (PARAMS.canny_low, PARAMS.canny_high)
+        assert half.max_obstacle_width_m == PARAMS.max_obstacle_width_m
+        assert half.azimuth_error_deg == PARAMS.azimuth_error_deg
+        quarter = PARAMS.reduced(4)
+        assert (quarter.blur_ksize, quarter.close_kernel_wh, quarter.min_height_px) == (
+            3, (3, 3), 3)
+        assert PARAMS.reduced(1) is PARAMS
+        with pytest.raises(ValueError, match="got 3"):
+            PARAMS.reduced(3)
+
+    @pytest.mark.parametrize(("range_m", "expected"), [(2.0, 2), (5.0, 2), (5.6, 1), (8.0, 1),
+                                                       (25.0, 1)])
+    def test_reduction_by_range(self, range_m: float, expected: int) -> None:
+        """Half resolution while Table 4's 0.11 m column spans 14 half-size pixels (to about
+        5.3 m with the paper's camera), full beyond; never more than max_reduction."""
+        assert reduction_for(range_m, 0.0, extrinsics=EXT, camera=CAMERA,
+                             params=PARAMS) == expected
+        never = ContourParams(max_reduction=1)
+        assert reduction_for(range_m, 0.0, extrinsics=EXT, camera=CAMERA, params=never) == 1
+        # The rule itself: the column's pixels at the target's depth, halved.
+        z = float(project(radar_to_cartesian(range_m, 0.0), EXT, CAMERA)[1][0])
+        assert (0.11 * CAMERA.fx / z / 2 >= 14.0) == (expected == 2)
+
+    @pytest.mark.parametrize(("distance", "azimuth", "seed"),
+                             [(3.0, 0.0, 1), (4.0, -7.0, 5), (5.0, 6.0, 2)])
+    def test_half_size_measures_as_full_size(self, distance: float, azimuth: float,
+                                             seed: int) -> None:
+        """The rendered column through the loop's path (JPEG, luma decoded at full and at half
+        size): the half-size search finds it with the full-size width, height, bearing and
+        box, in full-resolution pixels."""
+        sc = scene(distance, azimuth, seed=seed)
+        ok, buf = cv2.imencode(".jpg", sc.image, [cv2.IMWRITE_JPEG_QUALITY, 90])
+        assert ok
+        frame = CameraFrame(0.0, 1, jpeg=buf.reshape(-1))
+        r = reduction_for(distance, math.radians(azimuth), extrinsics=EXT, camera=CAMERA,
+                          params=PARAMS)
+        assert r == 2
+        kwargs: dict[str, Any] = {"extrinsics": EXT, "camera": CAMERA, "params": PARAMS}
+        full = extract(frame.contour_image(1), distance, math.radians(azimuth), **kwargs)
+        half = extract(frame.contour_image(2), distance, math.radians(azimuth), reduction=2,
+                       **kwargs)
+        assert half.reduction == 2
+        assert half.match is not None
+        assert half.window is not None
+        assert half.window.x1 <= CAMERA.width // 2 + 1
+        assert half.window.y1 <= CAMERA.height // 2
+        f, h = full.obstacle, half.obstacle
+        assert f.source == h.source == "fused"
+        assert h.width_m == pytest.approx(f.width_m, abs=0.004)  # under 4 % of 0.11 m
+        assert -1.5 <= width_error_px(h.width_m, distance) <= 3.0
+        assert h.height_m == pytest.approx(f.height_m, rel=0.03)
+        assert math.degrees(h.azimuth_rad) == pytest.approx(math.degrees(f.azimuth_rad),
+                                                            abs=0.1)
+        assert box_error(h.bbox_px, sc.bbox_px) <= 4
+        assert h.clipped == f.clipped
+
+    def test_radar_only_box_in_full_pixels(self) -> None:
+        """No outline at half size: the fallback box is given in the camera's full pixels."""
+        blank = np.full((CAMERA.height // 2, CAMERA.width // 2), 128, dtype=np.uint8)
+        full = extract_obstacle(np.full((CAMERA.height, CAMERA.width), 128, dtype=np.uint8),
+                                4.0, 0.0, extrinsics=EXT, camera=CAMERA, params=PARAMS)
+        half = extract_obstacle(blank, 4.0, 0.0, extrinsics=EXT, camera=CAMERA, params=PARAMS,
+                                reduction=2)
+        assert full.source == half.source == "radar_only"
+        assert half.width_m == full.width_m
+        assert box_error(half.bbox_px, full.bbox_px) <= 2
+
+    def test_wrong_size_names_the_reduction(self) -> None:
+        """A full-size image said to be reduced is refused, naming the reduced size."""
+        small = reduce_camera(CAMERA, 2)
+        with pytest.raises(ValueError, match=rf"camera reduced 2x is {small.width}x"):
+            extract(np.zeros((CAMERA.height, CAMERA.width), np.uint8), 4.0, 0.0,
+                    extrinsics=EXT, camera=CAMERA, params=PARAMS, reduction=2)
 
 
 class TestRenderedColumn:

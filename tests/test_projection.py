@@ -22,6 +22,7 @@ from avoidd.perception.projection import (
     pixel_to_bearing,
     project,
     radar_to_cartesian,
+    reduce_camera,
     scale_camera,
 )
 
@@ -214,3 +215,23 @@ class TestScaleCamera:
         """Another aspect ratio is a crop: ValueError naming both sizes."""
         with pytest.raises(ValueError, match=r"612x816.*1920x1080"):
             scale_camera(CAMERA, 612, 816)
+
+
+class TestReduceCamera:
+    @pytest.mark.parametrize("factor", [2, 4, 8])
+    def test_exact_scale_about_the_corner(self, factor: int) -> None:
+        """A DCT-scaled decode: a point lands at (u + ½)/f − ½, whatever the size rounding."""
+        odd = CAMERA.model_copy(update={"width": 1921, "height": 1081})
+        small = reduce_camera(odd, factor)
+        assert (small.width, small.height) == (-(-1921 // factor), -(-1081 // factor))
+        assert (small.fx, small.fy) == pytest.approx((FX / factor, FY / factor))
+        point = radar_to_cartesian(4.0, math.radians(-9.0), math.radians(2.0))
+        full, _ = project(point, paper_extrinsics(), odd)
+        reduced, _ = project(point, paper_extrinsics(), small)
+        np.testing.assert_allclose(reduced, (full + 0.5) / factor - 0.5, atol=1e-9)
+
+    def test_one_is_the_camera_and_others_refused(self) -> None:
+        """Factor 1 is the camera itself; 3 is not a JPEG reduction: ValueError naming it."""
+        assert reduce_camera(CAMERA, 1) is CAMERA
+        with pytest.raises(ValueError, match=r"reduction must be one of .* got 3"):
+            reduce_camera(CAMERA, 3)

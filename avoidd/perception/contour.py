@@ -14,7 +14,9 @@ The steps of Figure 4, each a function here:
    ``v₀ ± R·tan σ_ε·f_y/Z`` around the projected point ``(u₀, v₀)``: that is where the radar
    saw it.
 2. **Greyscale** (:func:`grayscale`, Eq. 5): ``0.299 R + 0.587 G + 0.114 B`` with the weights
-   written out (OpenCV images are BGR), rounded to the nearest integer.
+   written out (OpenCV images are BGR), rounded to the nearest integer. A grey image (H×W) is
+   taken as that grey already (:func:`as_grey`): a JPEG's luma is Eq. 5 of the camera's
+   pixels, and the fusion loop decodes only the luma (:mod:`avoidd.sensors.camera`).
 3. **Gaussian blur** 5×5, **Canny** and a **morphological closing** with a 3×15 (wide × tall)
    rectangle that joins the breaks of vertical edges (:func:`edge_map`). The paper names the
    steps, not their parameters. Canny's thresholds are 25 and 75 (Canny's own 1:3 ratio):
@@ -53,6 +55,24 @@ as bright as the sky) is measured on the few rows that show both sides, which ca
 narrow; wires joined to a pole's top and ground texture joined to its base can pull its axis
 and stretch its box (two of the six real pole photos).
 
+**Reduced images** (``extract(..., reduction=2)``). Decoding a JPEG at half its size (libjpeg's DCT
+scaling) and searching a quarter of the pixels costs about half as much CPU as full resolution
+(``avoidd bench fusion``). The image is then the camera's reduced ``reduction`` times per side
+(:func:`~avoidd.perception.projection.reduce_camera`: the intrinsics scaled exactly about the
+corner), and every parameter in pixels is scaled with it (:meth:`ContourParams.reduced`: the
+blur and closing kernels to the nearest odd size of at least 3, the minimum height rounded up);
+grey-level thresholds, metres, angles and fractions are kept, and so are the tolerances about
+the processed pixels themselves (Canny places an edge to ±1 of its pixels, marks nothing in its
+outermost 2, the sub-pixel search spans ±2). The obstacle's ``bbox_px`` is given back in the
+camera's full-resolution pixels; :class:`Extraction`'s match and window stay in the reduced
+image's. A width of few pixels is measured worse at half resolution (on the rendered column at
+6 m, 12 pixels at half resolution, the worst undersizing grew from 3 % to 6 %), so
+:func:`reduction_for` reduces only while the thinnest obstacle looked for
+(``thinnest_obstacle_m``, Table 4's 0.11 m column) spans at least ``reduced_min_width_px`` (14)
+reduced pixels at the radar target's depth: to about 5.3 m with the paper's camera; farther
+targets are searched at full resolution. A quarter (``reduction=4``) undersized the column by
+up to 13 % at 5 m and is not used by default (``max_reduction = 2``).
+
 **Radar-only fallback.** Without a contour the obstacle is reported at the radar's range and
 bearing with a conservative size: ``fallback_width_m`` (1 m: the widest obstacle the window looks
 for, wider than the trunks and poles of §2.6) plus twice the lateral uncertainty ``R·tan σ_α``,
@@ -74,7 +94,7 @@ clipped height as at least ``fallback_height_m``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -83,10 +103,12 @@ import numpy.typing as npt
 from avoidd.config.models import CameraConfig, RadarConfig
 from avoidd.perception.obstacle import BBox, Obstacle
 from avoidd.perception.projection import (
+    REDUCTIONS,
     Extrinsics,
     back_project,
     project,
     radar_to_cartesian,
+    reduce_camera,
 )
 
 Image = npt.NDArray[np.uint8]
@@ -118,6 +140,14 @@ class ContourParams:
     merge_fraction: float = 0.5
     fallback_width_m: float = 1.0
     fallback_height_m: float = 12.0
+    #: The thinnest obstacle measured (Table 4's column): whether a reduced image still
+    #: resolves it decides the reduction (:func:`reduction_for`).
+    thinnest_obstacle_m: float = 0.11
+    #: A reduced image is searched only while the thinnest obstacle spans this many of its
+    #: pixels (module docstring, "Reduced images").
+    reduced_min_width_px: float = 14.0
+    #: The largest reduction :func:`reduction_for` chooses (1: always full resolution).
+    max_reduction: int = 2
 
     @classmethod
     def for_radar(cls, radar: RadarConfig) -> ContourParams:
@@ -127,6 +157,26 @@ class ContourParams:
     def lateral_error_m(self, range_m: float) -> float:
         """``R·tan σ_α``: how far to the side of the radar bearing the obstacle may be."""
         return range_m * math.tan(math.radians(self.azimuth_error_deg))
+
+    def reduced(self, factor: int) -> ContourParams:
+        """These parameters for an image reduced ``factor`` times per side (one of
+        :data:`~avoidd.perception.projection.REDUCTIONS`): the kernels' sizes divided, to the
+        nearest odd size of at least 3, the minimum height divided and rounded up; the rest
+        is not in pixels and is kept (module docstring, "Reduced images")."""
+        if factor not in REDUCTIONS:
+            msg = f"image reduction must be one of {REDUCTIONS}, got {factor!r}"
+            raise ValueError(msg)
+        if factor == 1:
+            return self
+        w, h = self.close_kernel_wh
+        return replace(self, blur_ksize=_odd_size(self.blur_ksize / factor),
+                       close_kernel_wh=(_odd_size(w / factor), _odd_size(h / factor)),
+                       min_height_px=math.ceil(self.min_height_px / factor))
+
+
+def _odd_size(size: float) -> int:
+    """The odd kernel size nearest ``size``, at least 3 (7.5 → 7, 2.5 → 3)."""
+    return max(3, 2 * round((size - 1) / 2) + 1)
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,11 +248,16 @@ class ContourMatch:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Extraction:
-    """An :class:`Obstacle` with the evidence behind it (for drawing and diagnostics)."""
+    """An :class:`Obstacle` with the evidence behind it (for drawing and diagnostics).
+
+    ``match`` and ``window`` are in the pixels of the image searched, reduced ``reduction``
+    times per side; the obstacle's ``bbox_px`` is in the camera's full-resolution pixels.
+    """
 
     obstacle: Obstacle
     match: ContourMatch | None
     window: SearchWindow | None
+    reduction: int = 1
 
 
 def grayscale(image_bgr: Image) -> Image:
@@ -214,6 +269,19 @@ def grayscale(image_bgr: Image) -> Image:
     weights = np.array([GRAY_WEIGHTS_BGR], dtype=np.float32)
     out = cv2.transform(image_bgr, weights)
     return np.asarray(out.reshape(image_bgr.shape[:2]), dtype=np.uint8)
+
+
+def as_grey(image: Image) -> Image:
+    """The Eq. 5 grey of ``image``: a BGR image is converted (:func:`grayscale`), a grey one
+    (H×W ``uint8``, e.g. a JPEG's luma, see :meth:`avoidd.sensors.camera.CameraFrame.grey`) is
+    already that grey and is returned as it is."""
+    if image.ndim == 2 and image.dtype == np.uint8:
+        return image
+    if image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8:
+        return grayscale(image)
+    msg = (f"expected a BGR (H, W, 3) or grey (H, W) uint8 image, got {image.dtype} "
+           f"{image.shape}")
+    raise ValueError(msg)
 
 
 def edge_map(gray: Image, params: ContourParams) -> Image:
@@ -273,7 +341,7 @@ class _Outlines:
 def _outlines(image_bgr: Image, window: SearchWindow, params: ContourParams) -> _Outlines:
     """Steps 2–4 in the window; ``ok`` are the outlines that reach both bands."""
     roi = image_bgr[window.y0:window.y1, window.x0:window.x1]
-    blurred = _blur(grayscale(roi), params)
+    blurred = _blur(as_grey(roi), params)
     edges = _edges(blurred, params)
     found, _ = cv2.findContours(edges, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     contours = [np.asarray(c, dtype=np.int32) for c in found]
@@ -450,24 +518,65 @@ def find_contour(image_bgr: Image, window: SearchWindow, params: ContourParams
     return _measure(out, chosen, window, image_bgr.shape, params.close_kernel_wh[1])
 
 
-def _check_image(image_bgr: Image, camera: CameraConfig) -> None:
+def _check_image(image_bgr: Image, camera: CameraConfig, reduction: int) -> None:
     if image_bgr.shape[:2] != (camera.height, camera.width):
-        msg = (f"image is {image_bgr.shape[1]}x{image_bgr.shape[0]} but the camera is "
+        what = "the camera is" if reduction == 1 else f"the camera reduced {reduction}x is"
+        msg = (f"image is {image_bgr.shape[1]}x{image_bgr.shape[0]} but {what} "
                f"{camera.width}x{camera.height}; scale the camera first "
                "(avoidd.perception.projection.scale_camera)")
         raise ValueError(msg)
 
 
+def reduction_for(range_m: float, azimuth_rad: float, *, extrinsics: Extrinsics,
+                  camera: CameraConfig, params: ContourParams,
+                  elevation_rad: float | None = None) -> int:
+    """The largest reduction (up to ``params.max_reduction``) at which the thinnest obstacle
+    at this radar target still spans ``params.reduced_min_width_px`` pixels; 1 (full
+    resolution) for a target behind the camera. Module docstring, "Reduced images"."""
+    point = radar_to_cartesian(range_m, azimuth_rad, elevation_rad or 0.0)
+    _, depth = project(point, extrinsics, camera)
+    z = float(depth[0])
+    if not z > 0:
+        return 1
+    width_px = params.thinnest_obstacle_m * camera.fx / z
+    fits = [f for f in REDUCTIONS
+            if f <= params.max_reduction and width_px / f >= params.reduced_min_width_px]
+    return max(fits, default=1)
+
+
+def _full_resolution(box: BBox | None, reduction: int, camera: CameraConfig) -> BBox | None:
+    """A box (edges, end-exclusive) of the reduced image in the camera's full pixels."""
+    if box is None or reduction == 1:
+        return box
+    r = reduction
+    return (box[0] * r, box[1] * r, min(camera.width, box[2] * r),
+            min(camera.height, box[3] * r))
+
+
 def extract(image_bgr: Image, range_m: float, azimuth_rad: float, *, extrinsics: Extrinsics,
             camera: CameraConfig, params: ContourParams | None = None,
-            elevation_rad: float | None = None, t: float = 0.0) -> Extraction:
+            elevation_rad: float | None = None, t: float = 0.0,
+            reduction: int = 1) -> Extraction:
     """:func:`extract_obstacle` with the contour and the window it was found in."""
     if not (math.isfinite(range_m) and range_m > 0 and math.isfinite(azimuth_rad)):
         msg = f"radar target must have a positive range and a finite azimuth, got " \
               f"{range_m!r}, {azimuth_rad!r}"
         raise ValueError(msg)
-    _check_image(image_bgr, camera)
-    p = params if params is not None else ContourParams()
+    full = camera
+    camera = reduce_camera(full, reduction)
+    _check_image(image_bgr, camera, reduction)
+    p = (params if params is not None else ContourParams()).reduced(reduction)
+    found = _extract(image_bgr, range_m, azimuth_rad, extrinsics, camera, p, elevation_rad, t)
+    if reduction == 1:
+        return found
+    o = found.obstacle
+    return Extraction(replace(o, bbox_px=_full_resolution(o.bbox_px, reduction, full)),
+                      found.match, found.window, reduction)
+
+
+def _extract(image_bgr: Image, range_m: float, azimuth_rad: float, extrinsics: Extrinsics,
+             camera: CameraConfig, p: ContourParams, elevation_rad: float | None,
+             t: float) -> Extraction:
     window = search_window(range_m, azimuth_rad, extrinsics=extrinsics, camera=camera,
                            params=p, elevation_rad=elevation_rad)
     match = find_contour(image_bgr, window, p) if window is not None else None
@@ -527,16 +636,19 @@ def radar_only_obstacle(range_m: float, azimuth_rad: float, elevation_rad: float
 def extract_obstacle(image_bgr: Image, range_m: float, azimuth_rad: float, *,
                      extrinsics: Extrinsics, camera: CameraConfig,
                      params: ContourParams | None = None, elevation_rad: float | None = None,
-                     t: float = 0.0) -> Obstacle:
-    """The obstacle at one radar target in one BGR frame (§2.2–2.3).
+                     t: float = 0.0, reduction: int = 1) -> Obstacle:
+    """The obstacle at one radar target in one frame, BGR or grey (§2.2–2.3).
 
     ``image_bgr`` must have the camera's size (see
-    :func:`avoidd.perception.projection.scale_camera`). ``elevation_rad`` is the radar's
-    elevation when it measures one. Returns a ``"fused"`` obstacle when an outline is found at
-    the radar point, else a ``"radar_only"`` one with the fallback size.
+    :func:`avoidd.perception.projection.scale_camera`), reduced ``reduction`` times per side
+    when it is given (:func:`~avoidd.perception.projection.reduce_camera`; module docstring,
+    "Reduced images"). ``elevation_rad`` is the radar's elevation when it measures one. Returns
+    a ``"fused"`` obstacle when an outline is found at the radar point, else a ``"radar_only"``
+    one with the fallback size; ``bbox_px`` is in the camera's full-resolution pixels.
     """
     return extract(image_bgr, range_m, azimuth_rad, extrinsics=extrinsics, camera=camera,
-                   params=params, elevation_rad=elevation_rad, t=t).obstacle
+                   params=params, elevation_rad=elevation_rad, t=t,
+                   reduction=reduction).obstacle
 
 
 __all__ = [
@@ -545,6 +657,7 @@ __all__ = [
     "ContourParams",
     "Extraction",
     "SearchWindow",
+    "as_grey",
     "candidates",
     "edge_map",
     "extract",
@@ -552,5 +665,6 @@ __all__ = [
     "find_contour",
     "grayscale",
     "radar_only_obstacle",
+    "reduction_for",
     "search_window",
 ]

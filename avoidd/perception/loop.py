@@ -51,7 +51,12 @@ import structlog
 
 from avoidd._aio import DropOldestQueue, TaskOwner
 from avoidd.config.models import CameraConfig
-from avoidd.perception.contour import ContourParams, extract_obstacle, radar_only_obstacle
+from avoidd.perception.contour import (
+    ContourParams,
+    extract_obstacle,
+    radar_only_obstacle,
+    reduction_for,
+)
 from avoidd.perception.obstacle import Obstacle
 from avoidd.perception.projection import Extrinsics
 from avoidd.perception.timesync import Decision, FusionParams, RadarHistory, decide
@@ -75,7 +80,8 @@ class RadarSource(Protocol):
 
 @dataclass(slots=True)
 class FusionStats:
-    """Counters since the loop started. ``reasons`` counts each :class:`Decision` reason."""
+    """Counters since the loop started. ``reasons`` counts each :class:`Decision` reason,
+    ``reductions`` the extractions at each image reduction."""
 
     frames: int = 0
     radar_frames: int = 0
@@ -86,6 +92,8 @@ class FusionStats:
     radar_only: int = 0
     secondary: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
+    #: Extractions per image reduction (1: full resolution, 2: half; see ``_extract``).
+    reductions: dict[int, int] = field(default_factory=dict)
     extract_ms_total: float = 0.0
     extract_ms_max: float = 0.0
     started: float = 0.0
@@ -125,7 +133,6 @@ class FusionLoop:
         self._params = params
         self._extrinsics = extrinsics
         self._camera_config = camera_config
-        self._contour = contour
         self._camera_timeout_s = camera_timeout_s
         self._radar_only = radar_only_when_camera_silent
         self._radar_only_period_s = 1.0 / camera_fps
@@ -292,16 +299,25 @@ class FusionLoop:
         worker thread. Only frames that get here are decoded: the decision before it needed
         the receipt time alone, so frames beyond the warning distance cost no decoding. The
         frame gives the greyscale the extraction uses (:meth:`CameraFrame.contour_image`), not
-        the colour image it would throw away; ``extract_ms`` counts decoding and extraction.
-        A frame that does not decode is skipped (reason ``"undecodable"``), as a dropped one."""
+        the colour image it would throw away, at the reduction that still resolves the
+        thinnest obstacle at the target's range
+        (:func:`~avoidd.perception.contour.reduction_for`: half resolution for the near
+        targets, full for the far; ``stats.reductions``); ``extract_ms`` counts decoding and
+        extraction. A frame that does not decode is skipped (reason ``"undecodable"``), as a
+        dropped one."""
         target = decision.target
         assert target is not None
+        reduction = reduction_for(
+            target.range_m, target.azimuth_rad, extrinsics=self._extrinsics,
+            camera=self._camera_config, params=self._contour_params,
+            elevation_rad=target.elevation_rad)
 
         def work() -> Obstacle:
             return extract_obstacle(
-                frame.contour_image(), target.range_m, target.azimuth_rad,
-                extrinsics=self._extrinsics, camera=self._camera_config, params=self._contour,
-                elevation_rad=target.elevation_rad, t=frame.t_rx)
+                frame.contour_image(reduction), target.range_m, target.azimuth_rad,
+                extrinsics=self._extrinsics, camera=self._camera_config,
+                params=self._contour_params, elevation_rad=target.elevation_rad, t=frame.t_rx,
+                reduction=reduction)
 
         t0 = time.perf_counter()
         try:
@@ -313,6 +329,7 @@ class FusionLoop:
         ms = (time.perf_counter() - t0) * 1e3
         stats = self.stats
         stats.extracted += 1
+        stats.reductions[reduction] = stats.reductions.get(reduction, 0) + 1
         stats.fused += obstacle.source == "fused"
         stats.extract_ms_total += ms
         stats.extract_ms_max = max(stats.extract_ms_max, ms)

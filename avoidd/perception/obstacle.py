@@ -34,7 +34,8 @@ class Obstacle:
     * ``bbox_px``: the box in the image (``"radar_only"``: the fallback size projected around
       the radar point, ``None`` when that point is outside the image).
     * ``source``: ``"fused"`` when a contour was found at the radar point, else ``"radar_only"``.
-    * ``area_px``: pixels of the chosen outline (0 for ``"radar_only"``).
+    * ``area_px``: edge pixels of the chosen outline, in the image searched (a reduced image,
+      :func:`avoidd.perception.contour.extract`, has fewer; 0 for ``"radar_only"``).
     * ``clipped``: the contour reaches the image or search-window border, so the size is a lower
       bound.
     """

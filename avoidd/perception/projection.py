@@ -294,3 +294,29 @@ def scale_camera(camera: CameraConfig, width: int, height: int) -> CameraConfig:
     return camera.model_copy(update={
         "width": width, "height": height, "fx": camera.fx * sx, "fy": camera.fy * sy,
         "cx": (camera.cx + 0.5) * sx - 0.5, "cy": (camera.cy + 0.5) * sy - 0.5})
+
+
+#: Reductions a JPEG decoder gives for the cost of fewer IDCT outputs (libjpeg's DCT scaling,
+#: ``cv2.IMREAD_REDUCED_*``), and :func:`reduce_camera` models.
+REDUCTIONS: tuple[int, ...] = (1, 2, 4, 8)
+
+
+def reduce_camera(camera: CameraConfig, factor: int) -> CameraConfig:
+    """The camera's image reduced ``factor`` times on each side, as a JPEG decoder's DCT scaling
+    (``cv2.IMREAD_REDUCED_GRAYSCALE_2``, ...) delivers it.
+
+    Pixel ``(i, j)`` of the reduced image stands for the ``factor × factor`` block whose corner
+    is at ``(factor·i, factor·j)``: the scale is exactly ``1/factor`` about the image's corner
+    (``f' = f/factor``, ``c' = (c + ½)/factor − ½``, as :func:`scale_camera`), and a side that
+    is not a multiple of ``factor`` ends in a partial pixel (sizes are rounded up, as libjpeg
+    rounds them). ``factor`` must be one of :data:`REDUCTIONS`; 1 is the camera itself.
+    """
+    if factor not in REDUCTIONS:
+        msg = f"image reduction must be one of {REDUCTIONS}, got {factor!r}"
+        raise ValueError(msg)
+    if factor == 1:
+        return camera
+    return camera.model_copy(update={
+        "width": -(-camera.width // factor), "height": -(-camera.height // factor),
+        "fx": camera.fx / factor, "fy": camera.fy / factor,
+        "cx": (camera.cx + 0.5) / factor - 0.5, "cy": (camera.cy + 0.5) / factor - 0.5})

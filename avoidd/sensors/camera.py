@@ -135,6 +135,26 @@ def _decode(jpeg: npt.NDArray[np.uint8], flags: int) -> npt.NDArray[np.uint8]:
     return np.asarray(image, dtype=np.uint8)
 
 
+#: The luma-only decode of each reduction :meth:`CameraFrame.contour_image` offers.
+_REDUCED_LUMA: dict[int, int] = {1: cv2.IMREAD_GRAYSCALE, 2: cv2.IMREAD_REDUCED_GRAYSCALE_2,
+                                 4: cv2.IMREAD_REDUCED_GRAYSCALE_4,
+                                 8: cv2.IMREAD_REDUCED_GRAYSCALE_8}
+
+
+def _reduced_grey(image: npt.NDArray[np.uint8], reduction: int) -> npt.NDArray[np.uint8]:
+    """The grey of a decoded image, each ``reduction``-square block averaged (read-only)."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    height, width = grey.shape[:2]
+    out_w, out_h = -(-width // reduction), -(-height // reduction)
+    pad_w, pad_h = out_w * reduction - width, out_h * reduction - height
+    if pad_w or pad_h:
+        grey = cv2.copyMakeBorder(grey, 0, pad_h, 0, pad_w, cv2.BORDER_REPLICATE)
+    out = np.asarray(cv2.resize(grey, (out_w, out_h), interpolation=cv2.INTER_AREA),
+                     dtype=np.uint8)
+    out.setflags(write=False)
+    return out
+
+
 def is_jpeg(packet: npt.NDArray[np.uint8]) -> bool:
     """Whether a raw packet is a JPEG: bytes (one row) starting with the SOI marker FF D8."""
     return (packet.dtype == np.uint8 and packet.ndim <= 2 and packet.size >= 4
@@ -153,7 +173,7 @@ class CameraFrame:
     nobody looks at costs no decoding. :attr:`decodes` counts the decodes done.
     """
 
-    __slots__ = ("_decodes", "_grey", "_image", "_jpeg", "_lock", "_seq", "_t_rx")
+    __slots__ = ("_decodes", "_greys", "_image", "_jpeg", "_lock", "_seq", "_t_rx")
 
     def __init__(self, t_rx: float, seq: int, image: npt.NDArray[np.uint8] | None = None, *,
                  jpeg: npt.NDArray[np.uint8] | None = None) -> None:
@@ -166,7 +186,7 @@ class CameraFrame:
         if image is not None:
             image.setflags(write=False)
         self._image = image
-        self._grey: npt.NDArray[np.uint8] | None = None
+        self._greys: dict[int, npt.NDArray[np.uint8]] = {}
         self._decodes = 0
         self._lock = threading.Lock()
 
@@ -207,33 +227,45 @@ class CameraFrame:
                 self._image = _decode(self._jpeg, cv2.IMREAD_COLOR)
             return self._image
 
-    def contour_image(self) -> npt.NDArray[np.uint8]:
-        """What contour extraction needs of this frame, at the least decoding: :attr:`image`
-        when it is at hand, else the JPEG's luma as a BGR image of three equal channels.
+    def contour_image(self, reduction: int = 1) -> npt.NDArray[np.uint8]:
+        """What contour extraction needs of this frame, at the least decoding, read-only:
+        :attr:`image` when it is at hand, else the JPEG's luma, a grey H×W image; with
+        ``reduction`` 2, 4 or 8 a grey image that many times smaller per side (sides rounded
+        up), as :func:`avoidd.perception.projection.reduce_camera` models it.
 
         Extraction uses nothing of its image but the Eq. 5 grey ``0.299 R + 0.587 G + 0.114 B``
-        (:func:`avoidd.perception.contour.grayscale`), and Eq. 5 of three equal channels is
-        that channel. A JPEG stores exactly that grey: JFIF's luma is ``Y = 0.299 R + 0.587 G +
-        0.114 B`` of the camera's pixels, and the colour comes as two separate chroma planes.
-        Decoding only the luma (``IMREAD_GRAYSCALE``) skips the chroma and the colour
-        conversion, half the decode time; the grey differs from Eq. 5 of the decoded colour
-        image only by the rounding of the colour round trip (a grey level at most). Cached like
-        :attr:`image`; asking for :attr:`image` afterwards decodes the colour as well.
+        (:func:`avoidd.perception.contour.as_grey`), and a JPEG stores exactly that grey:
+        JFIF's luma is ``Y = 0.299 R + 0.587 G + 0.114 B`` of the camera's pixels, the colour
+        comes as two separate chroma planes. Decoding only the luma (``IMREAD_GRAYSCALE``)
+        skips the chroma's IDCT and the colour conversion, and hands extraction one plane
+        instead of three equal ones; the grey differs from Eq. 5 of the decoded colour image
+        only by the rounding of the colour round trip (a grey level at most). A reduction is
+        libjpeg's DCT scaling (``IMREAD_REDUCED_GRAYSCALE_2``, ...): each 8×8 block's IDCT
+        gives 4×4 (2×2, 1×1) pixels, the block's low frequencies — close to the mean of each
+        2×2 (4×4, 8×8) block, cheaper to decode and to search. A frame decoded already gives
+        its Eq. 5 grey (``cv2.cvtColor``) averaged over the same blocks (``INTER_AREA``, the
+        edge replicated to a whole block). Cached per reduction like :attr:`image`; asking for
+        :attr:`image` afterwards decodes the colour as well.
         """
+        if reduction not in _REDUCED_LUMA:
+            msg = f"reduction must be one of {tuple(_REDUCED_LUMA)}, got {reduction!r}"
+            raise ValueError(msg)
         image = self._image
-        if image is not None:
+        if image is not None and reduction == 1:
             return image
         with self._lock:
-            if self._image is not None:
+            if self._image is not None and reduction == 1:
                 return self._image
-            if self._grey is None:
-                assert self._jpeg is not None
-                self._decodes += 1
-                luma = _decode(self._jpeg, cv2.IMREAD_GRAYSCALE)
-                grey = np.asarray(cv2.cvtColor(luma, cv2.COLOR_GRAY2BGR), dtype=np.uint8)
-                grey.setflags(write=False)
-                self._grey = grey
-            return self._grey
+            grey = self._greys.get(reduction)
+            if grey is None:
+                if self._image is not None:
+                    grey = _reduced_grey(self._image, reduction)
+                else:
+                    assert self._jpeg is not None
+                    self._decodes += 1
+                    grey = _decode(self._jpeg, _REDUCED_LUMA[reduction])
+                self._greys[reduction] = grey
+            return grey
 
 
 @dataclass(frozen=True, slots=True)
