@@ -93,6 +93,7 @@ clipped height as at least ``fallback_height_m``.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -166,12 +167,16 @@ class ContourParams:
         if factor not in REDUCTIONS:
             msg = f"image reduction must be one of {REDUCTIONS}, got {factor!r}"
             raise ValueError(msg)
-        if factor == 1:
-            return self
-        w, h = self.close_kernel_wh
-        return replace(self, blur_ksize=_odd_size(self.blur_ksize / factor),
-                       close_kernel_wh=(_odd_size(w / factor), _odd_size(h / factor)),
-                       min_height_px=math.ceil(self.min_height_px / factor))
+        return self if factor == 1 else _reduced(self, factor)
+
+
+@functools.lru_cache(maxsize=16)
+def _reduced(params: ContourParams, factor: int) -> ContourParams:
+    """:meth:`ContourParams.reduced`, made once per parameters and factor (every frame asks)."""
+    w, h = params.close_kernel_wh
+    return replace(params, blur_ksize=_odd_size(params.blur_ksize / factor),
+                   close_kernel_wh=(_odd_size(w / factor), _odd_size(h / factor)),
+                   min_height_px=math.ceil(params.min_height_px / factor))
 
 
 def _odd_size(size: float) -> int:
@@ -380,7 +385,13 @@ def _fit_line(y: npt.NDArray[np.float64], x: npt.NDArray[np.float64], tol: float
     keep = np.ones(len(y), dtype=bool)
     a = b = 0.0
     for _ in range(3):
-        b, a = (float(c) for c in np.polyfit(y[keep], x[keep], 1))
+        # The least-squares line in closed form (np.polyfit's answer, a tenth of its time).
+        yk, xk = y[keep], x[keep]
+        ym, xm = float(yk.mean()), float(xk.mean())
+        dy = yk - ym
+        var = float(dy @ dy)
+        b = float(dy @ (xk - xm)) / var if var > 0 else 0.0
+        a = xm - b * ym
         keep = np.abs(x - (a + b * y)) <= tol
         if keep.sum() < 2:
             break
