@@ -57,18 +57,24 @@ class TestReducedRun:
         assert target["ok"] == (loop["camera_hz"] >= 29.5)
 
     def test_fusion_loop_cases(self, reduced: tuple[dict[str, Any], Path]) -> None:
-        """Three cases in one run: triggered (raw MJPEG, every frame extracted), beyond (the
-        target past the warning distance: nothing extracted) and the always-decode baseline;
-        the CPU target is judged on the triggered case, the ratio against the baseline."""
+        """Four cases in one run: triggered (raw MJPEG, every frame extracted at half size),
+        far (the same at full size, the column too thin for half), beyond (the target past the
+        warning distance: nothing extracted) and the always-decode baseline; the CPU target is
+        judged on triggered and on far, the ratio against the baseline."""
         doc, _ = reduced
         loop = doc["loop"]
         cases = loop["cases"]
-        assert set(cases) == {"triggered", "beyond", "baseline"}
+        assert set(cases) == {"triggered", "far", "beyond", "baseline"}
         assert cases["triggered"]["raw_mjpeg"]
+        assert cases["far"]["raw_mjpeg"]
         assert cases["beyond"]["raw_mjpeg"]
         assert not cases["baseline"]["raw_mjpeg"]
         assert cases["triggered"]["extractions"] > 0
         assert cases["baseline"]["extractions"] > 0
+        assert set(cases["triggered"]["reductions"]) == {"2"}
+        assert set(cases["far"]["reductions"]) == {"1"}
+        assert cases["far"]["radar_range_m"] < cases["far"]["warning_distance_m"]
+        assert cases["triggered"]["jpeg_kb"] > 0
         beyond = cases["beyond"]
         assert beyond["extractions"] == 0
         assert beyond["radar_range_m"] > beyond["warning_distance_m"]
@@ -76,10 +82,12 @@ class TestReducedRun:
         assert loop["cpu_use"] == cases["triggered"]["cpu_use"]
         assert loop["cpu_ratio"] == pytest.approx(
             cases["triggered"]["cpu_use"] / cases["baseline"]["cpu_use"])
-        (target,) = [t for t in doc["targets"] if t["name"].startswith("fusion loop CPU")]
-        assert target["at_least"] is False
-        assert target["limit"] == 35.0
-        assert target["value"] == pytest.approx(100 * loop["cpu_use"])
+        near, far = [t for t in doc["targets"] if t["name"].startswith("fusion loop CPU")]
+        for target, case in ((near, cases["triggered"]), (far, cases["far"])):
+            assert target["at_least"] is False
+            assert target["limit"] == 35.0
+            assert target["value"] == pytest.approx(100 * case["cpu_use"])
+        assert near["value"] == pytest.approx(100 * loop["cpu_use"])
 
     def test_document_keys(self, reduced: tuple[dict[str, Any], Path]) -> None:
         """The JSON has the table, photos, speed, targets and notes, and is written to --out."""
@@ -115,9 +123,10 @@ class TestReducedRun:
                 100 * abs(s["distance_m"] - g["distance_m"]) / g["distance_m"])
 
     def test_speed_and_targets(self, reduced: tuple[dict[str, Any], Path]) -> None:
-        """Speed is one-thread median ms with CPU use; seven targets (four of accuracy, one of
-        time, the loop's rate and CPU use), each judged on its value; none for the distance,
-        which is the radar's own noise."""
+        """Speed is one-thread median ms with CPU use; twelve targets (four of accuracy at full
+        resolution and four through the loop's path, one of time, the loop's rate and its CPU
+        use near and far), each judged on its value; none for the distance, which is the
+        radar's own noise."""
         doc, _ = reduced
         sp = doc["speed"]
         assert sp["frames"] == 5
@@ -126,7 +135,8 @@ class TestReducedRun:
         assert sp["median_ms"] > 0
         assert 0 < sp["cpu_use"] <= 1.5
         names = [t["name"] for t in doc["targets"]]
-        assert len(names) == 7
+        assert len(names) == 12
+        assert len([n for n in names if n.endswith("(hover, loop path)")]) == 4
         assert not [n for n in names if n.startswith("distance")]
         assert doc["radar_noise"]["range_sigma_m"] == fusion.RANGE_SIGMA_M
         for t in doc["targets"]:
@@ -154,6 +164,13 @@ class TestReducedRun:
                                  "leaning_pole_16.jpg"}
         assert ph["summary"]["aimed"]["hits"] >= 4
         assert ph["summary"]["blind"]["hits"] >= 3
+        # The luma at half size (the loop's near-target search) hits the same poles.
+        half = {m: {r["image"] for r in ph["images"] if r[f"{m}_half"]["hit"]}
+                for m in ("aimed", "blind")}
+        assert half["aimed"] >= {"leaning_pole_08.jpg", "leaning_pole_11.jpg",
+                                 "leaning_pole_13.jpg", "leaning_pole_16.jpg"}
+        assert half["blind"] >= {"leaning_pole_11.jpg", "leaning_pole_13.jpg",
+                                 "leaning_pole_16.jpg"}
 
     def test_text_report(self, reduced: tuple[dict[str, Any], Path]) -> None:
         """The table prints this run's numbers beside the paper's, and PASS/MISS per target."""
@@ -262,6 +279,23 @@ class TestAccuracyTargets:
         missed = [f"{t.name}: {t.value:.2f} {t.unit} (limit {t.limit})" for t in found
                   if not t.ok]
         assert not missed, missed
+
+    @pytest.mark.parametrize("pose", ["hover", "standing"])
+    def test_loop_path_targets_met(self, poses: dict[str, dict[str, Any]], pose: str) -> None:
+        """Through the loop's path (JPEG, luma at half size at 3-5 m) the same targets hold,
+        and its widths stay within a pixel of the full-resolution colour path's."""
+        table = poses[pose]
+        found = fusion.accuracy_targets(f"{pose}, loop path", table["loop"])
+        missed = [f"{t.name}: {t.value:.2f} {t.unit} (limit {t.limit})" for t in found
+                  if not t.ok]
+        assert not missed, missed
+        for g, lg in zip(table["groups"], table["loop"]["groups"], strict=True):
+            assert lg["summary"]["reductions"] == [2]
+            px = fusion.COLUMN_DIAMETER_M * VEHICLE.camera.fx / g["distance_m"]
+            for a, b in zip(g["scenes"], lg["scenes"], strict=True):
+                if a["width_source"] == b["width_source"] == "measured":
+                    assert abs(a["diameter_m"] - b["diameter_m"]) / fusion.COLUMN_DIAMETER_M \
+                        * px <= 1.0
 
     def test_bearing_is_what_the_camera_adds(self, poses: dict[str, dict[str, Any]]) -> None:
         """The camera's bearing is several times better than the radar's it started from."""

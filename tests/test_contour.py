@@ -152,18 +152,18 @@ class TestGrayscale:
 
 class TestReduced:
     def test_params_scaled(self) -> None:
-        """Half size: the kernels to the nearest odd size of at least 3, the minimum height
-        rounded up; grey levels, metres and angles kept; 1 is the parameters themselves."""
+        """Half size: the kernels to the nearest odd size, the minimum height rounded up; grey
+        levels, metres and angles kept; 1 is the parameters themselves."""
         half = PARAMS.reduced(2)
         assert half.blur_ksize == 3
-        assert half.close_kernel_wh == (3, 7)
+        assert half.close_kernel_wh == (1, 7)
         assert half.min_height_px == 5
         assert (half.canny_low, half.canny_high) == (PARAMS.canny_low, PARAMS.canny_high)
         assert half.max_obstacle_width_m == PARAMS.max_obstacle_width_m
         assert half.azimuth_error_deg == PARAMS.azimuth_error_deg
         quarter = PARAMS.reduced(4)
         assert (quarter.blur_ksize, quarter.close_kernel_wh, quarter.min_height_px) == (
-            3, (3, 3), 3)
+            1, (1, 3), 3)
         assert PARAMS.reduced(1) is PARAMS
         with pytest.raises(ValueError, match="got 3"):
             PARAMS.reduced(3)

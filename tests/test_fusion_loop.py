@@ -9,6 +9,7 @@ import os
 import time
 import tty
 from collections.abc import AsyncIterator, Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -18,6 +19,7 @@ from structlog.testing import capture_logs
 from avoidd.bench.scene import Column, radar_height, render
 from avoidd.config import load_vehicle
 from avoidd.config.models import CameraConfig, VehicleConfig
+from avoidd.perception.contour import ContourParams
 from avoidd.perception.loop import FusionLoop
 from avoidd.perception.projection import Extrinsics, scale_camera
 from avoidd.perception.timesync import FusionParams
@@ -51,6 +53,27 @@ def clip(tmp_path_factory: pytest.TempPathFactory, vehicle: VehicleConfig,
         scene = render(Column(RANGE_M + 0.055), camera=small_camera, extrinsics=extrinsics,
                        radar_height_m=radar_height(vehicle.mounting, vehicle.mounting.h_u_m),
                        seed=seed)
+        writer.write(scene.image)
+    writer.release()
+    return path
+
+
+@pytest.fixture(scope="module")
+def half_camera(vehicle: VehicleConfig) -> CameraConfig:
+    return scale_camera(vehicle.camera, 2 * W, 2 * H)
+
+
+@pytest.fixture(scope="module")
+def half_clip(tmp_path_factory: pytest.TempPathFactory, vehicle: VehicleConfig,
+              half_camera: CameraConfig) -> Path:
+    """Three rendered 960×540 frames of the column 3 m ahead (24 px wide), as an MJPG AVI."""
+    path = tmp_path_factory.mktemp("fusion-half") / "column.avi"
+    extrinsics = Extrinsics.from_config(vehicle.mounting)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 30.0,
+                             (half_camera.width, half_camera.height))
+    for seed in range(3):
+        scene = render(Column(RANGE_M + 0.055), camera=half_camera, extrinsics=extrinsics,
+                       radar_height_m=radar_height(vehicle.mounting, 1.0), seed=seed)
         writer.write(scene.image)
     writer.release()
     return path
@@ -158,6 +181,41 @@ class TestFusionLoop:
         assert latest.source == "fused"
         assert latest.range_m == pytest.approx(RANGE_M)
 
+
+    @pytest.mark.asyncio
+    @pytest.mark.parametrize(("min_width_px", "reduction"), [(10.0, 2), (30.0, 1)])
+    async def test_reduction_follows_the_column_width(
+            self, vehicle: VehicleConfig, half_camera: CameraConfig, half_clip: Path,
+            pty_link: tuple[int, Path], min_width_px: float, reduction: int) -> None:
+        """The 0.11 m column 3 m ahead is 24 px wide: searched at half size while 12 half-size
+        pixels are enough (reduced_min_width_px 10), at full size when they are not (30);
+        either way each extracted frame is decoded once, and the column is found with its
+        size and a box in the camera's full pixels."""
+        master, link = pty_link
+        contour = replace(ContourParams.for_radar(vehicle.radar),
+                          reduced_min_width_px=min_width_px)
+        async with (radar_stream(master),
+                    RadarReader(str(link), "nra24", stale_after_s=0.1) as radar,
+                    Camera(str(half_clip), loop=True, max_fps=30.0) as camera):
+            recording = Recording(camera)
+            async with FusionLoop(recording, radar, params=params(vehicle),
+                                  extrinsics=Extrinsics.from_config(vehicle.mounting),
+                                  camera_config=half_camera, contour=contour) as fusion:
+                obstacles = [await asyncio.wait_for(fusion.get(), 5.0) for _ in range(6)]
+                frames = list(recording.frames[1:-1])
+        assert set(fusion.stats.reductions) == {reduction}
+        assert fusion.stats.reductions[reduction] == fusion.stats.extracted
+        assert all(f.decodes == 1 for f in frames if f.seq > 1)
+        fused = [o for o in obstacles if o is not None and o.source == "fused"]
+        assert len(fused) >= 4
+        for o in fused:
+            assert o.width_m == pytest.approx(0.11, abs=0.02)
+            assert o.height_m == pytest.approx(2.1, rel=0.1)
+            assert o.bbox_px is not None
+            x0, y0, x1, y1 = o.bbox_px
+            assert 0 <= x0 < x1 <= half_camera.width
+            assert 0 <= y0 < y1 <= half_camera.height
+            assert x1 - x0 == pytest.approx(24, abs=4)  # full-size pixels at either size
 
     @pytest.mark.asyncio
     async def test_obstacles_from_real_sensors(self, vehicle: VehicleConfig,

@@ -19,6 +19,13 @@ and the **diameter** — the mean error per distance, and the worst *undersizing
 detour). A diameter that is the radar-only fallback (an outline never seen from both sides) is
 counted and reported, not scored as a measurement: it is the conservative size by design.
 
+*The loop's path.* Every scene is measured twice: as above, on the rendered colour image at full
+resolution (the method), and as the fusion loop sees a frame (:mod:`avoidd.perception.loop`):
+JPEG-encoded at quality LOOP_JPEG_QUALITY (the simulator's camera stream's), only the luma
+decoded, at the reduction :func:`~avoidd.perception.contour.reduction_for` picks for the radar's
+range (half resolution at 3, 4 and 5 m). Both are printed and both are scored, so a cheaper
+decoding that cost accuracy would show as a MISS.
+
 *Poses.* The paper does not give the pose of its validation. **Hover**: the body origin 1.0 m
 above the ground (camera 1.14 m, radar 0.86 m); the whole column is in view at all three
 distances. **Standing** as in §3.1: the camera is 0.46 m above the ground, and at 3 m a level
@@ -37,6 +44,9 @@ calibration, so a radar window cannot be computed. Two searches, both documented
   column ± its box width, the obstacle required to reach its centre column ± a quarter of the
   box width;
 * ``blind`` searches the whole image and takes the tallest outline.
+
+Each search runs on the photo as it is and on its luma decoded at half size (windows halved,
+boxes doubled back), the reduction the fusion loop uses for near targets.
 
 A *hit* is a detected box at least 90 % inside the annotated box (widened by the annotation's
 ±10 px tolerance) covering at least half its height; the IoU with the box is reported too (it is
@@ -65,6 +75,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import numpy.typing as npt
 import structlog
 
 from avoidd.bench import fusion_loop
@@ -74,12 +85,15 @@ from avoidd.config.models import VehicleConfig
 from avoidd.perception.contour import (
     ContourMatch,
     ContourParams,
+    Extraction,
     SearchWindow,
     extract,
     find_contour,
+    reduction_for,
 )
 from avoidd.perception.obstacle import BBox
 from avoidd.perception.projection import Extrinsics
+from avoidd.sensors.camera import CameraFrame
 
 log = structlog.get_logger()
 
@@ -111,6 +125,10 @@ TARGET_BEARING_DEG = 0.3
 #: Scenes whose column top is out of view that must be flagged ``clipped``, percent.
 TARGET_CLIPPED_PCT = 100.0
 TARGET_MEDIAN_MS = 10.0
+#: The loop's path encodes each scene as the simulator's camera stream does.
+LOOP_JPEG_QUALITY = 90
+#: The reduction of the photos' second search (module docstring, "Real photos").
+PHOTO_REDUCTION = 2
 QUANTITIES: tuple[str, ...] = ("distance", "height", "diameter")
 
 
@@ -137,14 +155,54 @@ def _errors_pct(measured: float, true: float) -> float:
     return 100.0 * (measured - true) / true
 
 
+def loop_extract(image: npt.NDArray[np.uint8], range_m: float, azimuth_rad: float, *,
+                 vehicle: VehicleConfig, params: ContourParams) -> Extraction:
+    """One scene as the fusion loop measures a frame: JPEG at LOOP_JPEG_QUALITY, the luma
+    decoded at the reduction chosen for the radar's range (module docstring)."""
+    ext = Extrinsics.from_config(vehicle.mounting)
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, LOOP_JPEG_QUALITY])
+    if not ok:
+        msg = f"JPEG encoding failed for an image of shape {image.shape}"
+        raise ValueError(msg)
+    frame = CameraFrame(0.0, 1, jpeg=np.asarray(buf, dtype=np.uint8).reshape(-1))
+    r = reduction_for(range_m, azimuth_rad, extrinsics=ext, camera=vehicle.camera,
+                      params=params)
+    return extract(frame.contour_image(r), range_m, azimuth_rad, extrinsics=ext,
+                   camera=vehicle.camera, params=params, reduction=r)
+
+
+def _scene_row(ex: Extraction, scene: Scene, distance: float, *, seed: int, bearing: float,
+               radar_bearing: float) -> dict[str, Any]:
+    o = ex.obstacle
+    # Truth: the column's top is inside the picture (not at its top border).
+    top_in_view = scene.bbox_px is not None and scene.bbox_px[1] > 2
+    measured_width = ex.match is not None and ex.match.two_sided_rows > 0
+    return {
+        "seed": seed, "bearing_deg": math.degrees(bearing),
+        "radar_bearing_deg": math.degrees(radar_bearing),
+        "distance_m": o.range_m, "height_m": o.height_m, "diameter_m": o.width_m,
+        "azimuth_deg": math.degrees(o.azimuth_rad), "source": o.source,
+        "clipped": o.clipped, "bbox_px": list(o.bbox_px) if o.bbox_px else None,
+        "top_in_view": top_in_view, "reduction": ex.reduction,
+        "width_source": "measured" if measured_width else "fallback",
+        "true_bbox_px": list(scene.bbox_px) if scene.bbox_px else None,
+        "errors_pct": {
+            "distance": _errors_pct(o.range_m, distance),
+            "height": _errors_pct(o.height_m, COLUMN_HEIGHT_M),
+            "diameter": _errors_pct(o.width_m, COLUMN_DIAMETER_M)},
+    }
+
+
 def table4_pose(vehicle: VehicleConfig, *, body_height_m: float, seeds: int,
                 first_seed: int = 0) -> dict[str, Any]:
-    """Every distance of Table 4 on ``seeds`` scenes each, from one vehicle pose."""
+    """Every distance of Table 4 on ``seeds`` scenes each, from one vehicle pose: ``groups``
+    on the colour image at full resolution, ``loop.groups`` through the loop's path."""
     ext = Extrinsics.from_config(vehicle.mounting)
     params = ContourParams.for_radar(vehicle.radar)
-    groups = []
+    groups, loop_groups = [], []
     for distance in DISTANCES_M:
-        scenes = []
+        scenes: list[dict[str, Any]] = []
+        loop_scenes: list[dict[str, Any]] = []
         for k in range(seeds):
             seed = first_seed + 1000 * int(distance) + k
             rng = np.random.default_rng(seed)
@@ -155,31 +213,21 @@ def table4_pose(vehicle: VehicleConfig, *, body_height_m: float, seeds: int,
             radar_bearing = bearing + math.radians(rng.normal(0.0, AZIMUTH_SIGMA_DEG))
             ex = extract(scene.image, measured_range, radar_bearing, extrinsics=ext,
                          camera=vehicle.camera, params=params)
-            o = ex.obstacle
-            # Truth: the column's top is inside the picture (not at its top border).
-            top_in_view = scene.bbox_px is not None and scene.bbox_px[1] > 2
-            measured_width = ex.match is not None and ex.match.two_sided_rows > 0
-            scenes.append({
-                "seed": seed, "bearing_deg": math.degrees(bearing),
-                "radar_bearing_deg": math.degrees(radar_bearing),
-                "distance_m": o.range_m, "height_m": o.height_m, "diameter_m": o.width_m,
-                "azimuth_deg": math.degrees(o.azimuth_rad), "source": o.source,
-                "clipped": o.clipped, "bbox_px": list(o.bbox_px) if o.bbox_px else None,
-                "top_in_view": top_in_view,
-                "width_source": "measured" if measured_width else "fallback",
-                "true_bbox_px": list(scene.bbox_px) if scene.bbox_px else None,
-                "errors_pct": {
-                    "distance": _errors_pct(o.range_m, distance),
-                    "height": _errors_pct(o.height_m, COLUMN_HEIGHT_M),
-                    "diameter": _errors_pct(o.width_m, COLUMN_DIAMETER_M)},
-            })
+            looped = loop_extract(scene.image, measured_range, radar_bearing, vehicle=vehicle,
+                                  params=params)
+            for rows, found in ((scenes, ex), (loop_scenes, looped)):
+                rows.append(_scene_row(found, scene, distance, seed=seed, bearing=bearing,
+                                       radar_bearing=radar_bearing))
         groups.append({"distance_m": distance, "scenes": scenes,
                        "summary": _summary(scenes, distance)})
+        loop_groups.append({"distance_m": distance, "scenes": loop_scenes,
+                            "summary": _summary(loop_scenes, distance)})
         log.info("bench.fusion_group", distance_m=distance, body_height_m=body_height_m,
                  scenes=len(scenes))
     return {"body_height_m": body_height_m,
             "camera_height_m": body_height_m + vehicle.mounting.h_c_m - vehicle.mounting.h_u_m,
-            "radar_height_m": radar_height(vehicle.mounting, body_height_m), "groups": groups}
+            "radar_height_m": radar_height(vehicle.mounting, body_height_m), "groups": groups,
+            "loop": {"jpeg_quality": LOOP_JPEG_QUALITY, "groups": loop_groups}}
 
 
 def _summary(scenes: list[dict[str, Any]], distance: float) -> dict[str, Any]:
@@ -214,6 +262,7 @@ def _summary(scenes: list[dict[str, Any]], distance: float) -> dict[str, Any]:
     bbox_err = [max(abs(a - b) for a, b in zip(s["bbox_px"], s["true_bbox_px"], strict=True))
                 for s in scenes if s["source"] == "fused" and s["true_bbox_px"]]
     out["bbox_error_px_median"] = statistics.median(bbox_err) if bbox_err else None
+    out["reductions"] = sorted({int(s.get("reduction", 1)) for s in scenes})
     return out
 
 
@@ -274,17 +323,35 @@ def photos(folder: Path | None, params: ContourParams | None = None) -> dict[str
         box = [c / 4 for c in entry["objects"][0]["bbox"]]
         row: dict[str, Any] = {"image": path.name, "label": entry["objects"][0]["label"],
                                "box_px": box}
+        jpeg = np.frombuffer(path.read_bytes(), dtype=np.uint8)
+        half = CameraFrame(0.0, 1, jpeg=jpeg).contour_image(PHOTO_REDUCTION)
+        r = PHOTO_REDUCTION
         for mode, window in photo_windows(image.shape, box).items():
-            match: ContourMatch | None = find_contour(image, window, p)
-            row[mode] = ({"found": False, "hit": False, "iou": 0.0} if match is None else
-                         {"found": True, "bbox_px": list(match.bbox_px),
-                          "extent_px": list(match.extent_px), **score_box(match.bbox_px, box)})
+            row[mode] = _photo_score(find_contour(image, window, p), box, 1)
+        for mode, window in photo_windows(half.shape, [c / r for c in box]).items():
+            row[f"{mode}_half"] = _photo_score(find_contour(half, window, p.reduced(r)), box, r)
         rows.append(row)
     scored = [r for r in rows if "error" not in r]
     summary = {mode: {"hits": sum(r[mode]["hit"] for r in scored), "images": len(scored),
                       "iou_mean": statistics.fmean(r[mode]["iou"] for r in scored)
-                      if scored else 0.0} for mode in ("aimed", "blind")}
-    return {"folder": str(folder), "images": rows, "summary": summary}
+                      if scored else 0.0} for mode in PHOTO_MODES}
+    return {"folder": str(folder), "images": rows, "summary": summary,
+            "half_reduction": PHOTO_REDUCTION}
+
+
+#: The photos' searches: on the photo, and on its luma at half size.
+PHOTO_MODES: tuple[str, ...] = ("aimed", "blind", "aimed_half", "blind_half")
+
+
+def _photo_score(match: ContourMatch | None, box: Sequence[float], reduction: int
+                 ) -> dict[str, Any]:
+    """One search's result against the annotated box, its boxes in the photo's pixels."""
+    if match is None:
+        return {"found": False, "hit": False, "iou": 0.0}
+    bbox = tuple(c * reduction for c in match.bbox_px)
+    extent = [c * reduction for c in match.extent_px]
+    return {"found": True, "bbox_px": list(bbox), "extent_px": extent,
+            **score_box((bbox[0], bbox[1], bbox[2], bbox[3]), box)}
 
 
 def speed(vehicle: VehicleConfig, frames: int) -> dict[str, Any]:
@@ -356,11 +423,15 @@ def radar_noise(table: dict[str, Any]) -> float:
 
 def targets(hover: dict[str, Any], timing: dict[str, Any], loop: dict[str, Any] | None,
             standing: dict[str, Any] | None = None) -> list[Target]:
-    """The fusion issue's targets: accuracy of what the camera adds in each pose, the
-    per-frame time and the fusion loop's rate."""
+    """The fusion issue's targets: accuracy of what the camera adds in each pose, at full
+    resolution and through the loop's path, the per-frame time, and the fusion loop's rate
+    and CPU use."""
     out = accuracy_targets("hover", hover)
     if standing is not None:
         out.extend(accuracy_targets("standing", standing))
+    for pose, table in (("hover", hover), ("standing", standing)):
+        if table is not None and "loop" in table:
+            out.extend(accuracy_targets(f"{pose}, loop path", table["loop"]))
     out.append(Target("per-frame extraction, 1920×1080, one thread, median",
                       timing["median_ms"], TARGET_MEDIAN_MS, "ms"))
     if loop is not None:
@@ -369,6 +440,11 @@ def targets(hover: dict[str, Any], timing: dict[str, Any], loop: dict[str, Any] 
         out.append(Target("fusion loop CPU use, target inside the warning distance (every frame "
                           "decoded and extracted), % of one core",
                           100 * loop["cpu_use"], 100 * fusion_loop.CPU_TARGET, "%"))
+        far = loop.get("cases", {}).get("far")
+        if far is not None:
+            out.append(Target(f"fusion loop CPU use, target {far['radar_range_m']:g} m (every "
+                              "frame decoded and extracted at full resolution), % of one core",
+                              100 * far["cpu_use"], 100 * fusion_loop.CPU_TARGET, "%"))
     return out
 
 
@@ -417,9 +493,15 @@ def run(vehicle: VehicleConfig, *, seeds: int = 10, with_standing: bool = True,
             "set as the daemon sets it; CPU use counts every thread (the pty's radar writer "
             "too). Cases: 'triggered', the target inside the warning distance (every frame "
             "decoded and extracted; the camera reads the MJPEG raw and only extracted frames "
-            "are decoded); 'beyond', the target beyond it (nothing decoded); 'baseline', "
-            "'triggered' with every frame decoded in the camera thread as before raw reading, "
-            "measured in the same run: the CPU ratio is triggered / baseline.",
+            "are decoded, here at half resolution); 'far', the same 7 m ahead (full "
+            "resolution: the column is too thin for half); 'beyond', the target beyond it "
+            "(nothing decoded); 'baseline', 'triggered' with every frame decoded in colour in "
+            "the camera thread as before raw reading (then reduced for the search), measured "
+            "in the same run: the CPU ratio is triggered / baseline.",
+            "Table 4 through the loop's path: each scene JPEG-encoded at quality "
+            f"{LOOP_JPEG_QUALITY} (the simulator's camera stream), its luma decoded at the "
+            "reduction the loop picks for the radar's range (half size at 3-5 m); scored "
+            "like the full-resolution colour path, both printed.",
             "Photos: no radar and no calibration; 'aimed' stands in for a radar bearing at the "
             "annotated pole's centre column, 'blind' searches the whole image.",
         ],
@@ -430,12 +512,45 @@ def _loop_case(name: str, lp: dict[str, Any]) -> str:
     """One line of the fusion loop section: a case's rate, extractions and CPU use."""
     mean = lp["extract_ms_mean"]
     mode = "raw MJPEG, decode on extraction" if lp.get("raw_mjpeg") else "decode every frame"
+    sizes = {"1": "full", "2": "half", "4": "quarter", "8": "eighth"}
+    at = ", ".join(f"{n} {sizes.get(k, k)}" for k, n in sorted(lp.get("reductions", {}).items()))
     return (f"  {name:<9} target {lp.get('radar_range_m', 0.0):>4.1f} m, {mode}: camera "
             f"{lp['camera_hz']:.2f} Hz processed, radar {lp['radar_hz']:.1f} Hz received, "
-            f"{lp['extractions']} extractions (decode + extract "
+            f"{lp['extractions']} extractions{f' ({at} size)' if at else ''} (decode + extract "
             f"{'-' if mean is None else f'{mean:.2f}'} ms mean, {lp['extract_ms_max']:.2f} ms "
             f"max), camera frames dropped {lp['camera_dropped']}, CPU use "
             f"{100 * lp['cpu_use']:.1f} % of one core")
+
+
+def _loop_path_lines(doc: dict[str, Any]) -> list[str]:
+    """Table 4 through the loop's path beside the full-resolution colour path."""
+    lines: list[str] = []
+    for pose in ("hover", "standing"):
+        t = doc["table4"][pose]
+        if t is None or "loop" not in t:
+            continue
+        if not lines:
+            lines.append(f"\nTable 4 through the fusion loop's path (JPEG quality "
+                         f"{t['loop']['jpeg_quality']}, luma, size chosen by range) | "
+                         "full-resolution colour")
+        for g, lg in zip(t["groups"], t["loop"]["groups"], strict=True):
+            full, sm = g["summary"], lg["summary"]
+            sizes = "/".join({1: "full", 2: "half"}.get(r, str(r)) for r in sm["reductions"])
+
+            def pair(key: str, fmt: str, a: dict[str, Any] = sm, b: dict[str, Any] = full
+                     ) -> str:
+                x, y = a[key], b[key]
+                return "-" if x is None else f"{x:{fmt}} | {'-' if y is None else f'{y:{fmt}}'}"
+            lines.append(
+                f"  {pose:<8} {g['distance_m']:.0f}m {sizes:<4}: diameter "
+                f"{sm['diameter']['measured_mm_mean']:.1f} | "
+                f"{full['diameter']['measured_mm_mean']:.1f} mm, err "
+                f"{pair('diameter_measured_error_pct_mean', '.2f')} %, worst undersizing "
+                f"{pair('diameter_undersize_pct_max', '.1f')} %, height err "
+                f"{pair('height_in_view_error_pct_mean', '.2f')} %, bearing err "
+                f"{pair('azimuth_error_deg_mean', '.2f')}°, fused {sm['fused']} | "
+                f"{full['fused']}, clipped {sm['clipped']} | {full['clipped']}")
+    return lines
 
 
 def format_report(doc: dict[str, Any]) -> str:
@@ -472,18 +587,20 @@ def format_report(doc: dict[str, Any]) -> str:
                          f"bbox error median {'-' if bbox is None else f'{bbox:.0f} px'}, "
                          f"bearing error {sm['azimuth_error_deg_mean']:.2f}° "
                          f"(radar {sm['radar_azimuth_error_deg_mean']:.2f}°)")
+    lines.extend(_loop_path_lines(doc))
     ph = doc["photos"]
     if "skipped" in ph:
         lines.append(f"\nReal pole photos: skipped ({ph['skipped']})")
     else:
         lines.append("\nReal pole photos (small/, boxes ÷ 4): hit = ≥ 90 % inside the box "
                      "(±10 px) and ≥ 50 % of its height")
+        modes = [m for m in PHOTO_MODES if m in ph["summary"]]
         for r in ph["images"]:
             if "error" in r:
                 lines.append(f"  {r['image']}: {r['error']}")
                 continue
             cells = "  ".join(f"{m} {'HIT ' if r[m]['hit'] else 'miss'} IoU {r[m]['iou']:.2f}"
-                              for m in ("aimed", "blind"))
+                              for m in modes)
             lines.append(f"  {r['image']:<22}{cells}")
         for m, sm in ph["summary"].items():
             lines.append(f"  {m}: {sm['hits']}/{sm['images']} hits, mean IoU "
@@ -498,9 +615,12 @@ def format_report(doc: dict[str, Any]) -> str:
         lines.append(f"\nFusion loop ({lp['image']}, {lp['seconds']:.1f} s a case, warning "
                      f"distance {lp['warning_distance_m']:.1f} m)")
         lines.extend(_loop_case(name, case) for name, case in lp.get("cases", {"": lp}).items())
+        if "jpeg_kb" in lp:
+            lines.append(f"  clip: MJPG, {lp['jpeg_kb']:.0f} kB a frame")
         if "cpu_ratio" in lp:
             lines.append(f"  CPU use triggered / baseline: {lp['cpu_ratio']:.2f} "
-                         f"(target: triggered < {100 * lp['cpu_target']:.0f} % of one core)")
+                         f"(target: triggered and far < {100 * lp['cpu_target']:.0f} % of one "
+                         "core)")
     lines.append("  * distance is the radar's range: its error is the injected radar noise, "
                  "not the method's (not a target)")
     lines.append("\nTargets")

@@ -4,11 +4,16 @@ A pty pair carries NRA24 frames from the simulator's encoder at 90 Hz; the camer
 MJPG file of rendered 1920×1080 column scenes at 30 fps through the real capture thread; the
 real :class:`~avoidd.perception.loop.FusionLoop` pairs and extracts, its warning distance set
 with :meth:`~avoidd.perception.loop.FusionLoop.set_warning_distance` as the daemon sets it.
-Three cases, run one after the other in the same process:
+Four cases, run one after the other in the same process:
 
 * ``triggered``: the paper's column RANGE_M ahead, inside the warning distance, so every
-  camera frame is decoded and extracted (the worst case); the camera reads the MJPEG raw and
-  the loop decodes what it extracts (:mod:`avoidd.sensors.camera`, "Raw MJPEG");
+  camera frame is decoded and extracted; the camera reads the MJPEG raw and the loop decodes
+  what it extracts (:mod:`avoidd.sensors.camera`, "Raw MJPEG"), here at half resolution
+  (:func:`~avoidd.perception.contour.reduction_for`: the column spans enough pixels);
+* ``far``: ``triggered`` with the column FAR_RANGE_M ahead, still inside the warning distance,
+  where it is too thin for half resolution: every frame decoded and searched at full
+  resolution (the narrower window of a farther target makes the search cheaper, the decoding
+  is the full frame's);
 * ``beyond``: the radar target BEYOND_RANGE_M ahead, beyond the warning distance: no frame is
   extracted, so none is decoded;
 * ``baseline``: ``triggered`` with the camera decoding every frame in its thread
@@ -16,10 +21,12 @@ Three cases, run one after the other in the same process:
   of, measured in the same run rather than quoted from another day or machine.
 
 Reported per case: camera frames processed per second (target ≥ 29.5 Hz), radar frames received
-per second, extractions and their time (decoding included), camera frames dropped, and the
-process's CPU use (CPU seconds of all threads per wall second: 1.0 is one full core; the
-radar writer of the pty is in the process too, a small part). Targets: the rate, and the
-triggered case's CPU use under CPU_TARGET of one core.
+per second, extractions (per image reduction) and their time (decoding included), camera frames
+dropped, and the process's CPU use (CPU seconds of all threads per wall second: 1.0 is one full
+core; the radar writer of the pty is in the process too, a small part). Targets: the rate, and
+the CPU use of ``triggered`` and of ``far`` under CPU_TARGET of one core. The clip is MJPG as
+OpenCV's FFmpeg writer encodes it (``jpeg_kb``: its mean frame size, about 70 kB); the
+simulator's camera streams quality 90 (several times larger, slower to decode).
 """
 
 from __future__ import annotations
@@ -50,6 +57,8 @@ from sitl.radar_encoder import nra24_cycle
 RADAR_HZ = 90.0
 CAMERA_FPS = 30.0
 RANGE_M = 3.0
+#: Inside the warning distance, beyond the range of half-resolution search (about 5.3 m).
+FAR_RANGE_M = 7.0
 BEYOND_RANGE_M = 12.0
 #: Extraction range set on the loop, as the daemon sets its planning horizon; any value between
 #: RANGE_M and BEYOND_RANGE_M gives the same two cases (extract every frame, or none).
@@ -57,12 +66,12 @@ WARNING_M = 8.0
 TARGET_HZ = 29.5
 #: The fusion issue's target: the triggered loop under 35 % of one core on this machine.
 CPU_TARGET = 0.35
-CASES = ("triggered", "beyond", "baseline")
+CASES = ("triggered", "far", "beyond", "baseline")
 
 
 def write_clip(path: Path, vehicle: VehicleConfig, frames: int, body_height_m: float, *,
-               seconds: float) -> None:
-    """``frames`` rendered scenes of the column RANGE_M ahead, repeated in turn to fill
+               seconds: float, range_m: float = RANGE_M) -> None:
+    """``frames`` rendered scenes of the column ``range_m`` ahead, repeated in turn to fill
     ``seconds`` of 30 fps MJPG (rendering is slow, encoding is not; a clip longer than the run
     keeps the replay's rewind out of the measurement)."""
     extrinsics = Extrinsics.from_config(vehicle.mounting)
@@ -73,13 +82,23 @@ def write_clip(path: Path, vehicle: VehicleConfig, frames: int, body_height_m: f
         msg = f"OpenCV cannot write MJPG video to {path}"
         raise OSError(msg)
     try:
-        images = [render(Column(RANGE_M + 0.055), camera=cam, extrinsics=extrinsics,
+        images = [render(Column(range_m + 0.055), camera=cam, extrinsics=extrinsics,
                          radar_height_m=radar_height(vehicle.mounting, body_height_m),
                          seed=seed).image for seed in range(frames)]
         for k in range(max(frames, math.ceil(seconds * CAMERA_FPS))):
             writer.write(images[k % frames])
     finally:
         writer.release()
+
+
+def _jpeg_kb(clip: Path) -> float:
+    """The clip's mean JPEG frame size in kB (from its size and frame count)."""
+    capture = cv2.VideoCapture(str(clip))
+    try:
+        count = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+    finally:
+        capture.release()
+    return clip.stat().st_size / max(1, count) / 1e3
 
 
 @contextlib.asynccontextmanager
@@ -135,7 +154,7 @@ async def _measure(vehicle: VehicleConfig, clip: Path, folder: Path, seconds: fl
         await asyncio.sleep(0.5)  # let the camera thread reach its pace
         s0 = fusion.stats
         frames0, radar0, extracted0 = s0.frames, s0.radar_frames, s0.extracted
-        ms0, reasons0 = s0.extract_ms_total, dict(s0.reasons)
+        ms0, reasons0, reductions0 = s0.extract_ms_total, dict(s0.reasons), dict(s0.reductions)
         wall0, cpu0 = time.monotonic(), time.process_time()
         await asyncio.sleep(seconds)
         wall, cpu = time.monotonic() - wall0, time.process_time() - cpu0
@@ -153,6 +172,9 @@ async def _measure(vehicle: VehicleConfig, clip: Path, folder: Path, seconds: fl
             "extract_ms_max": s.extract_ms_max,
             "fused": s.fused,
             "reasons": {k: v - reasons0.get(k, 0) for k, v in s.reasons.items()},
+            "reductions": {str(k): v - reductions0.get(k, 0) for k, v in s.reductions.items()
+                           if v - reductions0.get(k, 0)},
+            "jpeg_kb": _jpeg_kb(clip),
             "camera_dropped": camera.stats.dropped,
             "cpu_use": cpu / wall,
             "image": f"{vehicle.camera.width}x{vehicle.camera.height}",
@@ -169,13 +191,18 @@ def measure(vehicle: VehicleConfig, *, seconds: float = 5.0, clip_frames: int = 
     cases are under ``"cases"``, and ``"cpu_ratio"`` is triggered over baseline CPU use."""
     with tempfile.TemporaryDirectory(prefix="avoidd-fusion-loop-") as tmp:
         folder = Path(tmp)
-        clip = folder / "column.avi"
-        write_clip(clip, vehicle, clip_frames, body_height_m, seconds=seconds + 2.0)
-        settings = {"triggered": (RANGE_M, True), "beyond": (BEYOND_RANGE_M, True),
-                    "baseline": (RANGE_M, False)}
-        cases = {name: asyncio.run(_measure(vehicle, clip, folder, seconds, range_m=r,
+        clips = {r: folder / f"column-{r:g}m.avi" for r in (RANGE_M, FAR_RANGE_M)}
+        for r, clip in clips.items():
+            write_clip(clip, vehicle, clip_frames, body_height_m, seconds=seconds + 2.0,
+                       range_m=r)
+        # The beyond case replays the near clip: nothing of it is decoded.
+        settings = {"triggered": (RANGE_M, RANGE_M, True),
+                    "far": (FAR_RANGE_M, FAR_RANGE_M, True),
+                    "beyond": (BEYOND_RANGE_M, RANGE_M, True),
+                    "baseline": (RANGE_M, RANGE_M, False)}
+        cases = {name: asyncio.run(_measure(vehicle, clips[c], folder, seconds, range_m=r,
                                             raw_mjpeg=raw))
-                 for name, (r, raw) in settings.items()}
+                 for name, (r, c, raw) in settings.items()}
     triggered, baseline = cases["triggered"], cases["baseline"]
     return {**triggered, "cases": cases, "cpu_target": CPU_TARGET,
             "cpu_ratio": triggered["cpu_use"] / baseline["cpu_use"]}

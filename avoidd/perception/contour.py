@@ -59,16 +59,19 @@ and stretch its box (two of the six real pole photos).
 scaling) and searching a quarter of the pixels costs about half as much CPU as full resolution
 (``avoidd bench fusion``). The image is then the camera's reduced ``reduction`` times per side
 (:func:`~avoidd.perception.projection.reduce_camera`: the intrinsics scaled exactly about the
-corner), and every parameter in pixels is scaled with it (:meth:`ContourParams.reduced`: the
-blur and closing kernels to the nearest odd size of at least 3, the minimum height rounded up);
-grey-level thresholds, metres, angles and fractions are kept, and so are the tolerances about
-the processed pixels themselves (Canny places an edge to ±1 of its pixels, marks nothing in its
-outermost 2, the sub-pixel search spans ±2). The obstacle's ``bbox_px`` is given back in the
-camera's full-resolution pixels; :class:`Extraction`'s match and window stay in the reduced
-image's. A width of few pixels is measured worse at half resolution (on the rendered column at
-6 m, 12 pixels at half resolution, the worst undersizing grew from 3 % to 6 %), so
-:func:`reduction_for` reduces only while the thinnest obstacle looked for
-(``thinnest_obstacle_m``, Table 4's 0.11 m column) spans at least ``reduced_min_width_px`` (14)
+corner), and every parameter in pixels is scaled with it (:meth:`ContourParams.reduced`): the
+blur and closing kernels to the nearest odd size, the minimum height rounded up — at half size
+a 3×3 blur, a 1×7 closing and 5 rows. (A 3 px wide closing at half size, 6 px of the full
+image, joined texture to the poles of the real photos and lost two of their four hits.)
+Grey-level thresholds, metres, angles and fractions are kept, and so are the tolerances about
+the processed pixels themselves (Canny places an edge to ±1 of its pixels and marks nothing in
+its outermost 2, the sub-pixel search spans ±2). The obstacle's ``bbox_px`` is given back in
+the camera's full-resolution pixels; :class:`Extraction`'s match and window stay in the
+reduced image's. A width of few pixels is measured worse at half resolution: on rendered
+scenes of the 0.11 m column (hovering) the worst undersizing went from 3.2 % to 5.6 % at 6 m
+(12 pixels at half size, 20 scenes) and from 4.5 % to 5.0 % at 5 m (15 pixels, 30 scenes).
+So :func:`reduction_for` reduces only while the thinnest obstacle looked for
+(``thinnest_obstacle_m``, Table 4's column) spans at least ``reduced_min_width_px`` (14)
 reduced pixels at the radar target's depth: to about 5.3 m with the paper's camera; farther
 targets are searched at full resolution. A quarter (``reduction=4``) undersized the column by
 up to 13 % at 5 m and is not used by default (``max_reduction = 2``).
@@ -162,7 +165,7 @@ class ContourParams:
     def reduced(self, factor: int) -> ContourParams:
         """These parameters for an image reduced ``factor`` times per side (one of
         :data:`~avoidd.perception.projection.REDUCTIONS`): the kernels' sizes divided, to the
-        nearest odd size of at least 3, the minimum height divided and rounded up; the rest
+        nearest odd size (at least 1), the minimum height divided and rounded up; the rest
         is not in pixels and is kept (module docstring, "Reduced images")."""
         if factor not in REDUCTIONS:
             msg = f"image reduction must be one of {REDUCTIONS}, got {factor!r}"
@@ -180,8 +183,8 @@ def _reduced(params: ContourParams, factor: int) -> ContourParams:
 
 
 def _odd_size(size: float) -> int:
-    """The odd kernel size nearest ``size``, at least 3 (7.5 → 7, 2.5 → 3)."""
-    return max(3, 2 * round((size - 1) / 2) + 1)
+    """The odd kernel size nearest ``size``, at least 1 (7.5 → 7, 2.5 → 3, 1.5 → 1)."""
+    return max(1, 2 * round((size - 1) / 2) + 1)
 
 
 @dataclass(frozen=True, slots=True)
