@@ -306,16 +306,24 @@ class TestFusionLoop:
     @pytest.mark.asyncio
     async def test_close_twice(self, vehicle: VehicleConfig, small_camera: CameraConfig,
                                clip: Path, pty_link: tuple[int, Path]) -> None:
-        """aclose() twice is fine, and iteration ends after it."""
+        """aclose() twice is fine, and iteration ends after it; OpenCV runs on one thread
+        while the loop runs and gets its thread count back after it."""
         _master, link = pty_link
-        async with (RadarReader(str(link), "nra24") as radar,
-                    Camera(str(clip), loop=True, max_fps=30.0) as camera):
-            fusion = FusionLoop(camera, radar, params=params(vehicle),
-                                extrinsics=Extrinsics.from_config(vehicle.mounting),
-                                camera_config=small_camera)
-            fusion.start()
-            await fusion.aclose()
-            await fusion.aclose()
-            assert [o async for o in fusion] == []
-            with pytest.raises(RuntimeError, match="single-use"):
+        before = cv2.getNumThreads()
+        cv2.setNumThreads(2)
+        try:
+            async with (RadarReader(str(link), "nra24") as radar,
+                        Camera(str(clip), loop=True, max_fps=30.0) as camera):
+                fusion = FusionLoop(camera, radar, params=params(vehicle),
+                                    extrinsics=Extrinsics.from_config(vehicle.mounting),
+                                    camera_config=small_camera)
                 fusion.start()
+                assert cv2.getNumThreads() == 1
+                await fusion.aclose()
+                assert cv2.getNumThreads() == 2
+                await fusion.aclose()
+                assert [o async for o in fusion] == []
+                with pytest.raises(RuntimeError, match="single-use"):
+                    fusion.start()
+        finally:
+            cv2.setNumThreads(before)

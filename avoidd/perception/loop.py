@@ -35,6 +35,14 @@ sensors' own (:class:`~avoidd.sensors.radar.RadarReader` on the event loop's rea
   return at the radar's 30 m, the one behind another (Scenario C's tree 9 m behind the pole)
   too, and the camera measures each once it is the nearest inside the warning distance.
 
+* **OpenCV on one thread** (``opencv_threads=1``, the default). OpenCV's thread count is
+  process-wide, and this loop is the process's only heavy OpenCV user. Its pool's workers spin
+  between the short parallel jobs of one extraction (blur, Canny and closing of a window of a
+  few hundred thousand pixels): with the default pool the loop used 2–3 % of a core more at
+  30 fps here, for no shorter extraction (three alternating runs of each in ``avoidd bench
+  fusion``'s loop). The count is set on start and the previous one restored on close;
+  ``None`` leaves OpenCV alone.
+
 ``aclose()`` cancels and awaits both tasks and ends iteration; it is safe to call twice.
 """
 
@@ -47,6 +55,7 @@ from dataclasses import dataclass, field, replace
 from types import TracebackType
 from typing import Protocol
 
+import cv2
 import structlog
 
 from avoidd._aio import DropOldestQueue, TaskOwner
@@ -127,6 +136,7 @@ class FusionLoop:
         camera_fps: float = 30.0,
         queue_size: int = 8,
         clock: Callable[[], float] = time.monotonic,
+        opencv_threads: int | None = 1,
     ) -> None:
         self._camera = camera
         self._radar = radar
@@ -138,6 +148,8 @@ class FusionLoop:
         self._radar_only_period_s = 1.0 / camera_fps
         self._contour_params = contour or ContourParams()
         self._clock = clock
+        self._opencv_threads = opencv_threads
+        self._opencv_threads_before: int | None = None
         self._history = RadarHistory(horizon_s=max(1.0, 4 * params.stale_after_s))
         self._queue: DropOldestQueue[Obstacle] = DropOldestQueue(queue_size)
         self._tasks = TaskOwner("fusion")
@@ -162,6 +174,9 @@ class FusionLoop:
             msg = "FusionLoop is single-use: already started"
             raise RuntimeError(msg)
         self._started = True
+        if self._opencv_threads is not None:
+            self._opencv_threads_before = cv2.getNumThreads()
+            cv2.setNumThreads(self._opencv_threads)
         self.stats.started = self._clock()
         self._tasks.spawn(self._feed_radar(), "radar")
         self._tasks.spawn(self._process(), "camera")
@@ -176,6 +191,8 @@ class FusionLoop:
             await self._tasks.aclose()
             self._queue.close()
         finally:
+            if self._opencv_threads_before is not None:
+                cv2.setNumThreads(self._opencv_threads_before)
             self._closing.set()
 
     @property
