@@ -282,15 +282,16 @@ class TestAccuracyTargets:
 
     @pytest.mark.parametrize("pose", ["hover", "standing"])
     def test_loop_path_targets_met(self, poses: dict[str, dict[str, Any]], pose: str) -> None:
-        """Through the loop's path (JPEG, luma at half size at 3-5 m) the same targets hold,
-        and its widths stay within a pixel of the full-resolution colour path's."""
+        """Through the loop's path (JPEG, luma at half size at 3 and 4 m, full at 5 m) the same
+        targets hold, and its widths stay within a pixel of the full-resolution colour
+        path's."""
         table = poses[pose]
         found = fusion.accuracy_targets(f"{pose}, loop path", table["loop"])
         missed = [f"{t.name}: {t.value:.2f} {t.unit} (limit {t.limit})" for t in found
                   if not t.ok]
         assert not missed, missed
         for g, lg in zip(table["groups"], table["loop"]["groups"], strict=True):
-            assert lg["summary"]["reductions"] == [2]
+            assert lg["summary"]["reductions"] == ([2] if g["distance_m"] < 4.5 else [1])
             px = fusion.COLUMN_DIAMETER_M * VEHICLE.camera.fx / g["distance_m"]
             for a, b in zip(g["scenes"], lg["scenes"], strict=True):
                 if a["width_source"] == b["width_source"] == "measured":

@@ -168,21 +168,21 @@ class TestReduced:
         with pytest.raises(ValueError, match="got 3"):
             PARAMS.reduced(3)
 
-    @pytest.mark.parametrize(("range_m", "expected"), [(2.0, 2), (5.0, 2), (5.6, 1), (8.0, 1),
+    @pytest.mark.parametrize(("range_m", "expected"), [(2.0, 2), (4.3, 2), (4.8, 1), (8.0, 1),
                                                        (25.0, 1)])
     def test_reduction_by_range(self, range_m: float, expected: int) -> None:
-        """Half resolution while Table 4's 0.11 m column spans 14 half-size pixels (to about
-        5.3 m with the paper's camera), full beyond; never more than max_reduction."""
+        """Half resolution while Table 4's 0.11 m column spans 16 half-size pixels (to about
+        4.5 m with the paper's camera), full beyond; never more than max_reduction."""
         assert reduction_for(range_m, 0.0, extrinsics=EXT, camera=CAMERA,
                              params=PARAMS) == expected
         never = ContourParams(max_reduction=1)
         assert reduction_for(range_m, 0.0, extrinsics=EXT, camera=CAMERA, params=never) == 1
         # The rule itself: the column's pixels at the target's depth, halved.
         z = float(project(radar_to_cartesian(range_m, 0.0), EXT, CAMERA)[1][0])
-        assert (0.11 * CAMERA.fx / z / 2 >= 14.0) == (expected == 2)
+        assert (0.11 * CAMERA.fx / z / 2 >= 16.0) == (expected == 2)
 
     @pytest.mark.parametrize(("distance", "azimuth", "seed"),
-                             [(3.0, 0.0, 1), (4.0, -7.0, 5), (5.0, 6.0, 2)])
+                             [(3.0, 0.0, 1), (4.0, -7.0, 5), (4.3, 6.0, 2)])
     def test_half_size_measures_as_full_size(self, distance: float, azimuth: float,
                                              seed: int) -> None:
         """The rendered column through the loop's path (JPEG, luma decoded at full and at half

@@ -23,8 +23,8 @@ counted and reported, not scored as a measurement: it is the conservative size b
 resolution (the method), and as the fusion loop sees a frame (:mod:`avoidd.perception.loop`):
 JPEG-encoded at quality LOOP_JPEG_QUALITY (the simulator's camera stream's), only the luma
 decoded, at the reduction :func:`~avoidd.perception.contour.reduction_for` picks for the radar's
-range (half resolution at 3, 4 and 5 m). Both are printed and both are scored, so a cheaper
-decoding that cost accuracy would show as a MISS.
+range (half resolution at 3 and 4 m, full at 5 m). Both are printed and both are scored, so a
+cheaper decoding that cost accuracy would show as a MISS.
 
 *Poses.* The paper does not give the pose of its validation. **Hover**: the body origin 1.0 m
 above the ground (camera 1.14 m, radar 0.86 m); the whole column is in view at all three
@@ -500,7 +500,7 @@ def run(vehicle: VehicleConfig, *, seeds: int = 10, with_standing: bool = True,
             "in the same run: the CPU ratio is triggered / baseline.",
             "Table 4 through the loop's path: each scene JPEG-encoded at quality "
             f"{LOOP_JPEG_QUALITY} (the simulator's camera stream), its luma decoded at the "
-            "reduction the loop picks for the radar's range (half size at 3-5 m); scored "
+            "reduction the loop picks for the radar's range (half size at 3 and 4 m); scored "
             "like the full-resolution colour path, both printed.",
             "Photos: no radar and no calibration; 'aimed' stands in for a radar bearing at the "
             "annotated pole's centre column, 'blind' searches the whole image.",

@@ -57,7 +57,7 @@ from sitl.radar_encoder import nra24_cycle
 RADAR_HZ = 90.0
 CAMERA_FPS = 30.0
 RANGE_M = 3.0
-#: Inside the warning distance, beyond the range of half-resolution search (about 5.3 m).
+#: Inside the warning distance, beyond the range of half-resolution search (about 4.5 m).
 FAR_RANGE_M = 7.0
 BEYOND_RANGE_M = 12.0
 #: Extraction range set on the loop, as the daemon sets its planning horizon; any value between

@@ -69,12 +69,14 @@ its outermost 2, the sub-pixel search spans ±2). The obstacle's ``bbox_px`` is 
 the camera's full-resolution pixels; :class:`Extraction`'s match and window stay in the
 reduced image's. A width of few pixels is measured worse at half resolution: on rendered
 scenes of the 0.11 m column (hovering) the worst undersizing went from 3.2 % to 5.6 % at 6 m
-(12 pixels at half size, 20 scenes) and from 4.5 % to 5.0 % at 5 m (15 pixels, 30 scenes).
+(12 pixels at half size, 20 scenes), from 4.5 % to 5.0 % at 5 m (15 pixels, 30 scenes) and
+from 3.6 % to 4.4 % at 4.5 m (16.5 pixels, 30 scenes), where the mean error grows by 0.3 %.
 So :func:`reduction_for` reduces only while the thinnest obstacle looked for
-(``thinnest_obstacle_m``, Table 4's column) spans at least ``reduced_min_width_px`` (14)
-reduced pixels at the radar target's depth: to about 5.3 m with the paper's camera; farther
-targets are searched at full resolution. A quarter (``reduction=4``) undersized the column by
-up to 13 % at 5 m and is not used by default (``max_reduction = 2``).
+(``thinnest_obstacle_m``, Table 4's column) spans at least ``reduced_min_width_px`` (16)
+reduced pixels at the radar target's depth: to about 4.5 m with the paper's camera, beyond
+the paper's 3 m warning distance; farther targets are searched at full resolution. A quarter
+(``reduction=4``) undersized the column by up to 13 % at 5 m and is not used by default
+(``max_reduction = 2``).
 
 **Radar-only fallback.** Without a contour the obstacle is reported at the radar's range and
 bearing with a conservative size: ``fallback_width_m`` (1 m: the widest obstacle the window looks
@@ -149,7 +151,7 @@ class ContourParams:
     thinnest_obstacle_m: float = 0.11
     #: A reduced image is searched only while the thinnest obstacle spans this many of its
     #: pixels (module docstring, "Reduced images").
-    reduced_min_width_px: float = 14.0
+    reduced_min_width_px: float = 16.0
     #: The largest reduction :func:`reduction_for` chooses (1: always full resolution).
     max_reduction: int = 2
 
