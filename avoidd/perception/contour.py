@@ -69,8 +69,8 @@ its outermost 2, the sub-pixel search spans ±2). The obstacle's ``bbox_px`` is 
 the camera's full-resolution pixels; :class:`Extraction`'s match and window stay in the
 reduced image's. A width of few pixels is measured worse at half resolution: on rendered
 scenes of the 0.11 m column (hovering) the worst undersizing went from 3.2 % to 5.6 % at 6 m
-(12 pixels at half size, 20 scenes), from 4.5 % to 5.0 % at 5 m (15 pixels, 30 scenes) and
-from 3.6 % to 4.4 % at 4.5 m (16.5 pixels, 30 scenes), where the mean error grows by 0.3 %.
+(12 pixels at half size, 20 scenes), from 4.5 % to 5.0 % at 5 m (14.5 pixels, 30 scenes) and
+from 3.6 % to 4.4 % at 4.5 m (16 pixels, 30 scenes), where the mean error grows by 0.3 %.
 So :func:`reduction_for` reduces only while the thinnest obstacle looked for
 (``thinnest_obstacle_m``, Table 4's column) spans at least ``reduced_min_width_px`` (16)
 reduced pixels at the radar target's depth: to about 4.5 m with the paper's camera, beyond
