@@ -12,7 +12,10 @@ sensors' own (:class:`~avoidd.sensors.radar.RadarReader` on the event loop's rea
 * One task moves radar frames into a :class:`~avoidd.perception.timesync.RadarHistory`.
 * One task waits for each new camera frame, asks :func:`~avoidd.perception.timesync.decide`
   whether it pairs and triggers, and if so runs contour extraction (§2.3) in a worker thread —
-  it is CPU work of several milliseconds, which must not stall the event loop. A frame that
+  it is CPU work of several milliseconds, which must not stall the event loop. Only what the
+  extraction needs is decoded: the JPEG's luma, at half size while the thinnest obstacle
+  looked for still spans enough pixels at the target's range (about 4.5 m with the paper's
+  camera; :func:`~avoidd.perception.contour.reduction_for`), at full size beyond. A frame that
   arrives while one is being extracted waits in the camera's one-frame slot (older ones are
   dropped there, and counted), so the loop always works on the newest image.
 * Obstacles go to a bounded queue that drops the oldest (iterate the loop or ``await get()``),
