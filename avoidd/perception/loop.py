@@ -12,7 +12,10 @@ sensors' own (:class:`~avoidd.sensors.radar.RadarReader` on the event loop's rea
 * One task moves radar frames into a :class:`~avoidd.perception.timesync.RadarHistory`.
 * One task waits for each new camera frame, asks :func:`~avoidd.perception.timesync.decide`
   whether it pairs and triggers, and if so runs contour extraction (§2.3) in a worker thread —
-  it is CPU work of several milliseconds, which must not stall the event loop. A frame that
+  it is CPU work of several milliseconds, which must not stall the event loop. Only what the
+  extraction needs is decoded: the JPEG's luma, at half size while the thinnest obstacle
+  looked for still spans enough pixels at the target's range (about 4.5 m with the paper's
+  camera; :func:`~avoidd.perception.contour.reduction_for`), at full size beyond. A frame that
   arrives while one is being extracted waits in the camera's one-frame slot (older ones are
   dropped there, and counted), so the loop always works on the newest image.
 * Obstacles go to a bounded queue that drops the oldest (iterate the loop or ``await get()``),
@@ -39,6 +42,13 @@ sensors' own (:class:`~avoidd.sensors.radar.RadarReader` on the event loop's rea
   the top of every iteration of the processing task, a frame processed or a wait for one timed
   out. The wait is bounded (``camera_timeout_s``, then the camera's period), so an unplugged
   camera keeps it beating: a silent sensor is a degraded daemon, not a dead one.
+* **OpenCV on one thread** (``opencv_threads=1``, the default). OpenCV's thread count is
+  process-wide, and this loop is the process's only heavy OpenCV user. Its pool's workers spin
+  between the short parallel jobs of one extraction (blur, Canny and closing of a window of a
+  few hundred thousand pixels): with the default pool the loop used 2–3 % of a core more at
+  30 fps here, for no shorter extraction (three alternating runs of each in ``avoidd bench
+  fusion``'s loop). The count is set on start and the previous one restored on close;
+  ``None`` leaves OpenCV alone.
 
 ``aclose()`` cancels and awaits both tasks and ends iteration; it is safe to call twice.
 """
@@ -52,11 +62,17 @@ from dataclasses import dataclass, field, replace
 from types import TracebackType
 from typing import Protocol
 
+import cv2
 import structlog
 
 from avoidd._aio import DropOldestQueue, TaskOwner
 from avoidd.config.models import CameraConfig
-from avoidd.perception.contour import ContourParams, extract_obstacle, radar_only_obstacle
+from avoidd.perception.contour import (
+    ContourParams,
+    extract_obstacle,
+    radar_only_obstacle,
+    reduction_for,
+)
 from avoidd.perception.obstacle import Obstacle
 from avoidd.perception.projection import Extrinsics
 from avoidd.perception.timesync import Decision, FusionParams, RadarHistory, decide
@@ -80,7 +96,8 @@ class RadarSource(Protocol):
 
 @dataclass(slots=True)
 class FusionStats:
-    """Counters since the loop started. ``reasons`` counts each :class:`Decision` reason."""
+    """Counters since the loop started. ``reasons`` counts each :class:`Decision` reason,
+    ``reductions`` the extractions at each image reduction."""
 
     frames: int = 0
     radar_frames: int = 0
@@ -91,6 +108,8 @@ class FusionStats:
     radar_only: int = 0
     secondary: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
+    #: Extractions per image reduction (1: full resolution, 2: half; see ``_extract``).
+    reductions: dict[int, int] = field(default_factory=dict)
     extract_ms_total: float = 0.0
     extract_ms_max: float = 0.0
     started: float = 0.0
@@ -129,19 +148,21 @@ class FusionLoop:
         queue_size: int = 8,
         clock: Callable[[], float] = time.monotonic,
         heartbeat: Callable[[], None] | None = None,
+        opencv_threads: int | None = 1,
     ) -> None:
         self._camera = camera
         self._radar = radar
         self._params = params
         self._extrinsics = extrinsics
         self._camera_config = camera_config
-        self._contour = contour
         self._camera_timeout_s = camera_timeout_s
         self._radar_only = radar_only_when_camera_silent
         self._radar_only_period_s = 1.0 / camera_fps
         self._contour_params = contour or ContourParams()
         self._clock = clock
         self._beat = heartbeat if heartbeat is not None else _no_beat
+        self._opencv_threads = opencv_threads
+        self._opencv_threads_before: int | None = None
         self._history = RadarHistory(horizon_s=max(1.0, 4 * params.stale_after_s))
         self._queue: DropOldestQueue[Obstacle] = DropOldestQueue(queue_size)
         self._tasks = TaskOwner("fusion")
@@ -166,6 +187,9 @@ class FusionLoop:
             msg = "FusionLoop is single-use: already started"
             raise RuntimeError(msg)
         self._started = True
+        if self._opencv_threads is not None:
+            self._opencv_threads_before = cv2.getNumThreads()
+            cv2.setNumThreads(self._opencv_threads)
         self.stats.started = self._clock()
         self._tasks.spawn(self._feed_radar(), "radar")
         self._tasks.spawn(self._process(), "camera")
@@ -180,6 +204,8 @@ class FusionLoop:
             await self._tasks.aclose()
             self._queue.close()
         finally:
+            if self._opencv_threads_before is not None:
+                cv2.setNumThreads(self._opencv_threads_before)
             self._closing.set()
 
     @property
@@ -304,16 +330,25 @@ class FusionLoop:
         worker thread. Only frames that get here are decoded: the decision before it needed
         the receipt time alone, so frames beyond the warning distance cost no decoding. The
         frame gives the greyscale the extraction uses (:meth:`CameraFrame.contour_image`), not
-        the colour image it would throw away; ``extract_ms`` counts decoding and extraction.
-        A frame that does not decode is skipped (reason ``"undecodable"``), as a dropped one."""
+        the colour image it would throw away, at the reduction that still resolves the
+        thinnest obstacle at the target's range
+        (:func:`~avoidd.perception.contour.reduction_for`: half resolution for the near
+        targets, full for the far; ``stats.reductions``); ``extract_ms`` counts decoding and
+        extraction. A frame that does not decode is skipped (reason ``"undecodable"``), as a
+        dropped one."""
         target = decision.target
         assert target is not None
+        reduction = reduction_for(
+            target.range_m, target.azimuth_rad, extrinsics=self._extrinsics,
+            camera=self._camera_config, params=self._contour_params,
+            elevation_rad=target.elevation_rad)
 
         def work() -> Obstacle:
             return extract_obstacle(
-                frame.contour_image(), target.range_m, target.azimuth_rad,
-                extrinsics=self._extrinsics, camera=self._camera_config, params=self._contour,
-                elevation_rad=target.elevation_rad, t=frame.t_rx)
+                frame.contour_image(reduction), target.range_m, target.azimuth_rad,
+                extrinsics=self._extrinsics, camera=self._camera_config,
+                params=self._contour_params, elevation_rad=target.elevation_rad, t=frame.t_rx,
+                reduction=reduction)
 
         t0 = time.perf_counter()
         try:
@@ -325,6 +360,7 @@ class FusionLoop:
         ms = (time.perf_counter() - t0) * 1e3
         stats = self.stats
         stats.extracted += 1
+        stats.reductions[reduction] = stats.reductions.get(reduction, 0) + 1
         stats.fused += obstacle.source == "fused"
         stats.extract_ms_total += ms
         stats.extract_ms_max = max(stats.extract_ms_max, ms)
