@@ -20,6 +20,7 @@ from avoidd.flight.vehicle import Vehicle
 from avoidd.perception.obstacle import Obstacle, Source
 from avoidd.perception.pose_history import Pose, PoseHistory
 from avoidd.perception.tracker import (
+    WIDTH_QUANTILE,
     Confirmed,
     Reacquired,
     Rejected,
@@ -289,9 +290,9 @@ class TestWidth:
         assert confirmed.track.east_m == pytest.approx(-14.85 - w / 2)
 
     def test_the_camera_width_replaces_it(self) -> None:
-        """From the second fused detection the upper quartile of the measured widths is the
-        track's (with a few, about the largest); the run is told (Updated) because the width
-        and the centre moved."""
+        """From the second fused detection the upper decile of the measured widths is the
+        track's (with a few, the largest); the run is told (Updated) because the width and
+        the centre moved."""
         tr = tracker()
         pole = (0.0, -15.0)
         events: list[TrackEvent] = []
@@ -304,28 +305,37 @@ class TestWidth:
             events += tr.add(d, pose)
             seen = sorted(w for _, w in widths[4:i + 1])
             assert tr.tracks[0].width_m == (VEHICLE.tracker.radar_only_width_m if i < 5
-                                            else seen[math.ceil(0.75 * len(seen)) - 1])
+                                            else seen[math.ceil(WIDTH_QUANTILE * len(seen)) - 1])
         (update,) = of(Updated, events)
         assert update.previous[2] == VEHICLE.tracker.radar_only_width_m
         assert update.track.width_m == pytest.approx(0.30)
         # The centre moves by half the change of width along the bearing.
         assert update.moved_m == pytest.approx((VEHICLE.tracker.radar_only_width_m - 0.30) / 2,
                                                abs=0.01)
-        assert tr.tracks[0].width_m == 0.30  # of 0.20, 0.25, 0.30, 0.35
-        assert tr.tracks[0].east_m == pytest.approx(-15.0, abs=0.01)
+        assert tr.tracks[0].width_m == 0.35  # the largest of four
+        assert tr.tracks[0].east_m == pytest.approx(-15.0 + 0.15 - 0.175, abs=0.01)
 
     def test_a_few_merged_contours_do_not_widen_it(self) -> None:
         """A pole with a tree behind it on the same bearing: most contours are the pole's
-        0.3 m, one in five the merged 1.8 m of both. The width stays the pole's."""
+        0.3 m, one in twelve the merged 1.8 m of both. The width stays the pole's; a tree's
+        crown, measured on a third of the frames (the trunk on the rest), stays the crown."""
         tr = tracker()
         pole = (0.0, -25.0)
         for i in range(40):
             pose = flying_west(i / FPS)
             d = detect(pose, pole, 0.3, source="fused",
-                       measured_width=1.8 if i % 5 == 4 else 0.3)
+                       measured_width=1.8 if i % 12 == 11 else 0.3)
             assert d is not None
             tr.add(d, pose)
         assert tr.tracks[0].width_m == pytest.approx(0.3)
+        tr = tracker()
+        for i in range(40):
+            pose = flying_west(i / FPS)
+            d = detect(pose, pole, 1.5, source="fused",
+                       measured_width=1.5 if i % 3 == 2 else 0.3)
+            assert d is not None
+            tr.add(d, pose)
+        assert tr.tracks[0].width_m == pytest.approx(1.5)
 
 
 class TestRefinement:

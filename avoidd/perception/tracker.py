@@ -62,12 +62,14 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   fallback). From the ``fused_width_n``-th fused detection on, the width is the upper
   :data:`WIDTH_QUANTILE` (nearest rank) of the fused widths of the last :data:`MAX_SAMPLES`
   fused detections: with a few it is the largest (the paper's widths are underestimates,
-  Table 4: up to 27.3 % short, and a clipped contour is a lower bound); with many, a quarter
+  Table 4: up to 27.3 % short, and a clipped contour is a lower bound); with many, a tenth
   of them may be wrong without moving it. It was the largest until the closed loop showed
   why not: a pole with a tree 9 m behind it on the same bearing gets the merged contour of
   both now and then (0.3 m measured on most frames, 1.5–2.1 m on a few), and the largest
-  made a 0.3 m pole 2.6 m wide, which turned the detour into a no-path hold at 5 m/s. The
-  one step down from the radar-only stand-in to the first measured widths remains.
+  made a 0.3 m pole 2.6 m wide, which turned the detour into a no-path hold at 5 m/s. Not
+  lower: a tree's contour is its 0.3 m trunk on many frames and its 1.5 m crown on the rest,
+  and the upper quartile made the crown 0.78 m (the upper decile: 1.54 m; the pole 0.41 m).
+  The one step down from the radar-only stand-in to the first measured widths remains.
 * **Updates**: a confirmed track whose centre has moved, or whose width has changed, by more
   than ``update_m`` (0.2 m, under one 0.25 m planning-grid cell) since it was last reported
   emits :class:`Updated`.
@@ -109,7 +111,7 @@ if TYPE_CHECKING:
 #: Detections kept per track for its estimate (6.7 s at 30 fps).
 MAX_SAMPLES = 200
 #: The quantile of the fused widths a track is given (module docstring, "Width").
-WIDTH_QUANTILE = 0.75
+WIDTH_QUANTILE = 0.9
 
 WidthSource = Literal["camera", "radar_only"]
 
