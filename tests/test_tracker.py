@@ -174,8 +174,7 @@ class TestAssociation:
         by_east = sorted(confirmed, key=lambda t: -t.east_m)
         for track, (truth, width) in zip(by_east, [(pole, 0.3), (tree, 1.0)], strict=True):
             assert math.hypot(track.north_m - truth[0], track.east_m - truth[1]) < 0.25
-            # Measured up to 27.3 % short (uniformly): the upper quartile is at most about
-            # 7 % short — which the 1.9 m safety margin covers many times over.
+            # Measured up to 27.3 % short (uniformly): the largest is within a few per cent.
             assert width * (1 - 0.273 * 0.3) <= track.width_m <= width + 0.05
         assert not [t for t in tr.tracks if not t.confirmed]
 
@@ -290,9 +289,8 @@ class TestWidth:
         assert confirmed.track.east_m == pytest.approx(-14.85 - w / 2)
 
     def test_the_camera_width_replaces_it(self) -> None:
-        """From the second fused detection the upper decile of the measured widths is the
-        track's (with a few, the largest); the run is told (Updated) because the width and
-        the centre moved."""
+        """From the second fused detection the largest measured width is the track's; the
+        run is told (Updated) because the width and the centre moved."""
         tr = tracker()
         pole = (0.0, -15.0)
         events: list[TrackEvent] = []
@@ -315,24 +313,15 @@ class TestWidth:
         assert tr.tracks[0].width_m == 0.35  # the largest of four
         assert tr.tracks[0].east_m == pytest.approx(-15.0 + 0.15 - 0.175, abs=0.01)
 
-    def test_a_few_merged_contours_do_not_widen_it(self) -> None:
-        """A pole with a tree behind it on the same bearing: most contours are the pole's
-        0.3 m, one in twelve the merged 1.8 m of both. The width stays the pole's; a tree's
-        crown, measured on a third of the frames (the trunk on the rest), stays the crown."""
+    def test_a_crown_seen_on_few_frames_is_the_width(self) -> None:
+        """A tree's contour is its trunk on most frames and its crown on the rest: the crown
+        is the width, though it is measured on one frame in eight."""
         tr = tracker()
-        pole = (0.0, -25.0)
+        tree = (0.0, -25.0)
         for i in range(40):
             pose = flying_west(i / FPS)
-            d = detect(pose, pole, 0.3, source="fused",
-                       measured_width=1.8 if i % 12 == 11 else 0.3)
-            assert d is not None
-            tr.add(d, pose)
-        assert tr.tracks[0].width_m == pytest.approx(0.3)
-        tr = tracker()
-        for i in range(40):
-            pose = flying_west(i / FPS)
-            d = detect(pose, pole, 1.5, source="fused",
-                       measured_width=1.5 if i % 3 == 2 else 0.3)
+            d = detect(pose, tree, 1.5, source="fused",
+                       measured_width=1.5 if i % 8 == 7 else 0.3)
             assert d is not None
             tr.add(d, pose)
         assert tr.tracks[0].width_m == pytest.approx(1.5)

@@ -390,6 +390,8 @@ class AvoidanceExecutor:
                       action="holding; the operator must take over")
             return record
         record.plan_time_s = time.monotonic() - t_plan
+        if record.planned_ne:  # braked after flying from motion: that plan was flown too
+            record.earlier_plans.append(record.planned_ne)
         self._note_plan(record, detour, row_index)
         if detour.escape_ne is not None:
             log.warning("avoid.way_out", row=row_index, clearance_m=round(clearance, 2),

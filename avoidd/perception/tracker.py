@@ -59,17 +59,17 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   nearest ones). It converges on the true centre as the detections' errors average out.
 * **Width**: an obstacle the camera has not measured (``source == "radar_only"``: camera
   silent, no contour) is ``tracker.radar_only_width_m`` wide (1 m, the contour search's own
-  fallback). From the ``fused_width_n``-th fused detection on, the width is the upper
-  :data:`WIDTH_QUANTILE` (nearest rank) of the fused widths of the last :data:`MAX_SAMPLES`
-  fused detections: with a few it is the largest (the paper's widths are underestimates,
-  Table 4: up to 27.3 % short, and a clipped contour is a lower bound); with many, a tenth
-  of them may be wrong without moving it. It was the largest until the closed loop showed
-  why not: a pole with a tree 9 m behind it on the same bearing gets the merged contour of
-  both now and then (0.3 m measured on most frames, 1.5–2.1 m on a few), and the largest
-  made a 0.3 m pole 2.6 m wide, which turned the detour into a no-path hold at 5 m/s. Not
-  lower: a tree's contour is its 0.3 m trunk on many frames and its 1.5 m crown on the rest,
-  and the upper quartile made the crown 0.78 m (the upper decile: 1.54 m; the pole 0.41 m).
-  The one step down from the radar-only stand-in to the first measured widths remains.
+  fallback). From the ``fused_width_n``-th fused detection on, the width is the largest of
+  the fused widths of the last :data:`MAX_SAMPLES` fused detections (:data:`WIDTH_QUANTILE`
+  = 1): the paper's widths are underestimates (Table 4: up to 27.3 % short), a clipped
+  contour is a lower bound, and a tree's contour is its 0.3 m trunk on most frames and its
+  1.5 m crown on the few where the crown is in the window. Lower quantiles were tried in the
+  closed loop and rejected: the upper quartile made a crown 0.78 m, the upper decile made the
+  trees of Scenario B 0.15–0.3 m and passed one at 2.44 m, inside the 2.5 m safety radius.
+  The price is paid on the safe side: a pole with a tree behind it on the same bearing now
+  and then gets the merged contour of both and is sized up to 2.6 m (a longer detour, or no
+  path in a narrow strip). The one step down from the radar-only stand-in to the first
+  measured widths remains.
 * **Updates**: a confirmed track whose centre has moved, or whose width has changed, by more
   than ``update_m`` (0.2 m, under one 0.25 m planning-grid cell) since it was last reported
   emits :class:`Updated`.
@@ -111,7 +111,7 @@ if TYPE_CHECKING:
 #: Detections kept per track for its estimate (6.7 s at 30 fps).
 MAX_SAMPLES = 200
 #: The quantile of the fused widths a track is given (module docstring, "Width").
-WIDTH_QUANTILE = 0.9
+WIDTH_QUANTILE = 1.0
 
 WidthSource = Literal["camera", "radar_only"]
 
