@@ -430,8 +430,10 @@ class TestOperatorFlight:
     @staticmethod
     def _check_watch_lines(text: str) -> None:
         lines = text.splitlines()
+        # The run's states as events, and as the status snapshots show them: a loaded machine
+        # may start the watch (1-2 s of interpreter start) after the take-off event went out.
         states = [ln.split("state=")[1].split()[0] for ln in lines
-                  if " run.state " in ln and "state=" in ln]
+                  if (" run.state " in ln or " status " in ln) and "state=" in ln]
         for state in ("takeoff", "mission", "avoiding", "paused", "landing", "done"):
             assert state in states, states
         assert any(" run.row_completed row=0" in ln for ln in lines)

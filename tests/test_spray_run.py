@@ -272,7 +272,7 @@ class TestSprayRun:
             assert doc["obstacles"][0]["min_distance_m"] == pytest.approx(
                 truth["obstacles"][0]["min_distance_m"], abs=0.3)
 
-    @pytest.mark.parametrize("speed_mps", [2.0, 3.0])
+    @pytest.mark.parametrize("speed_mps", [3.0])  # 2 m/s passes too; 3 m/s has less room
     async def test_obstacle_confirmed_mid_detour_is_replanned(self, tmp_path: Path,
                                                               speed_mps: float) -> None:
         """Scenario C's failure in the closed loop: the detour round the pole is flying when

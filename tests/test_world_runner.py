@@ -116,7 +116,11 @@ async def test_external_vehicle_radar_end_to_end(tmp_path: Path) -> None:
         stop.set()
         await asyncio.to_thread(world.join, 5.0)
         sender.close()
-    assert [e["event"] for e in events][:3] == ["listening", "vehicle", "ready"]
+    # "vehicle" on the first heartbeat, "ready" on the home: one read may bring both, in
+    # either order.
+    first = [e["event"] for e in events][:3]
+    assert first[0] == "listening"
+    assert sorted(first[1:]) == ["ready", "vehicle"]
     assert not link.exists()
 
 
