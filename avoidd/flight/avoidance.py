@@ -557,6 +557,8 @@ class AvoidanceExecutor:
                     pending = None
                     if replanned is not None:
                         path, conflict, retry_at = replanned, None, math.inf
+                        # Progress is along the new path from here: the stall watch too.
+                        best, best_t = -1.0, time.monotonic()
                     else:
                         # Planned again closer; a conflict that comes within the stopping
                         # distance first makes _splice refuse, and the vehicle brakes.
