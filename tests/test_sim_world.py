@@ -361,6 +361,9 @@ async def test_outages_then_take_off_with_the_obstacle_truth(tmp_path: Path) -> 
                     task.cancel()
                 await asyncio.gather(*pumps, return_exceptions=True)
             frames_after = cam.stats.frames_read
+            # The first may have been read before the count (it waited in the slot); the
+            # second is read after it.
+            await cam.next_frame(timeout=3.0)
             await cam.next_frame(timeout=3.0)
             assert cam.stats.frames_read > frames_after
         await sim.events_async("camera_resumed")  # the status file trails by 0.1 s
