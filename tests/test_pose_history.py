@@ -6,11 +6,12 @@ import math
 import time
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from avoidd.flight.state import GeoPosition, VehicleState, VelocityNed
+from avoidd.flight.state import Attitude, GeoPosition, VehicleState, VelocityNed
 from avoidd.flight.vehicle import Vehicle
 from avoidd.perception.pose_history import (
     Pose,
@@ -173,3 +174,71 @@ class TestFromTelemetry:
         assert t0 <= s.position_t_s <= t1 <= s.position_ned_t_s <= t2
         assert s.position is not None
         assert s.position.rel_alt_m == 2.0
+
+
+def _rotation(heading_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
+    """Body FRD → NED as the product of the three elementary rotations (3-2-1)."""
+    psi, theta, phi = np.radians([heading_deg, pitch_deg, roll_deg])
+    rz = np.array([[np.cos(psi), -np.sin(psi), 0], [np.sin(psi), np.cos(psi), 0], [0, 0, 1]])
+    ry = np.array([[np.cos(theta), 0, np.sin(theta)], [0, 1, 0],
+                   [-np.sin(theta), 0, np.cos(theta)]])
+    rx = np.array([[1, 0, 0], [0, np.cos(phi), -np.sin(phi)], [0, np.sin(phi), np.cos(phi)]])
+    return rz @ ry @ rx
+
+
+class TestAttitude:
+    """Roll and pitch place body-frame points (the radar is fixed to the body)."""
+
+    @given(st.floats(0.0, 359.0), st.floats(-30.0, 30.0), st.floats(-30.0, 30.0),
+           st.tuples(st.floats(-10.0, 10.0), st.floats(-30.0, 30.0), st.floats(-3.0, 3.0)))
+    def test_point_matches_the_composed_rotation(self, heading: float, pitch: float,
+                                                 roll: float,
+                                                 point: tuple[float, float, float]) -> None:
+        pose = Pose(0.0, 5.0, -7.0, -2.0, heading, None, roll, pitch)
+        x, y, z = point
+        ned = _rotation(heading, pitch, roll) @ np.array([y, x, -z])
+        n, e, up = pose.point_to_route(x, y, z)
+        assert (n, e, up) == pytest.approx((5.0 + ned[0], -7.0 + ned[1], -ned[2]), abs=1e-9)
+
+    def test_level_is_the_heading_rotation(self) -> None:
+        pose = Pose(0.0, 1.0, 2.0, -2.0, 270.0)
+        n, e, up = pose.point_to_route(0.5, 8.0, -0.14)
+        assert (n, e) == pytest.approx(pose.body_to_route(0.5, 8.0))
+        assert up == pytest.approx(-0.14)
+
+    def test_nose_down_lowers_what_is_ahead(self) -> None:
+        """Pitched 12° nose down (accelerating), a point 3 m along the body's Y is 0.62 m
+        lower and 6 cm nearer (horizontally) than with the vehicle level."""
+        pose = Pose(0.0, 0.0, 0.0, -1.0, 0.0, None, 0.0, -12.0)
+        n, e, up = pose.point_to_route(0.0, 3.0, 0.0)
+        assert up == pytest.approx(-3.0 * math.sin(math.radians(12.0)))
+        assert n == pytest.approx(3.0 * math.cos(math.radians(12.0)))
+        assert e == pytest.approx(0.0)
+        # Right wing down (roll +10°): a point to the right is lower.
+        rolled = Pose(0.0, 0.0, 0.0, -1.0, 0.0, None, 10.0, 0.0)
+        assert rolled.point_to_route(2.0, 0.0, 0.0)[2] == pytest.approx(
+            -2.0 * math.sin(math.radians(10.0)))
+
+    def test_interpolated_and_from_state(self) -> None:
+        h = PoseHistory()
+        h.add(Pose(0.0, 0.0, 0.0, -1.0, 90.0, None, 2.0, -10.0))
+        h.add(Pose(0.1, 0.0, 0.2, -1.0, 90.0, None, 4.0, -6.0))
+        p = h.at(0.025)
+        assert (p.roll_deg, p.pitch_deg) == pytest.approx((2.5, -9.0))
+        frame = LocalFrame(32.2, 119.5)
+        s = VehicleState(position=GeoPosition(32.2, 119.5, 21.0, 1.0), heading_deg=90.0,
+                         position_t_s=1.0, attitude=Attitude(3.0, -11.0))
+        pose = pose_from_state(s, frame)
+        assert pose is not None
+        assert (pose.roll_deg, pose.pitch_deg) == (3.0, -11.0)
+        level = pose_from_state(VehicleState(position=s.position, heading_deg=90.0,
+                                             position_t_s=1.0), frame)
+        assert level is not None
+        assert (level.roll_deg, level.pitch_deg) == (0.0, 0.0)
+
+    def test_vehicle_applies_attitude_and_skips_nan(self) -> None:
+        v = Vehicle("udpin://0.0.0.0:1")
+        v._apply_attitude(SimpleNamespace(roll_deg=1.5, pitch_deg=-8.0, yaw_deg=270.0))
+        assert v.state.attitude == Attitude(1.5, -8.0)
+        v._apply_attitude(SimpleNamespace(roll_deg=math.nan, pitch_deg=0.0, yaw_deg=0.0))
+        assert v.state.attitude == Attitude(1.5, -8.0)

@@ -438,6 +438,25 @@ class TestGroundReturns:
         tr.add(low, pose)
         assert len(tr.tracks) == 1
 
+    def test_ground_seen_pitched_is_ground(self) -> None:
+        """Accelerating at 1 m, pitched 12° nose down: the radar's lower beam edge (-15° in
+        its own frame) meets the ground 2.9 m ahead. Through the pose's pitch that return is
+        on the ground and rejected; taken as level it would be 0.6 m up, an obstacle (the
+        ghosts that held every FPC 1 run)."""
+        mounting = VEHICLE.mounting
+        radar_z = mounting.h_r_m - mounting.h_u_m  # radar below the body origin (Eq. 4)
+        pitch, edge = math.radians(-12.0), math.radians(-15.0)
+        radar_up = 1.0 + mounting.h_u_m + radar_z  # above the ground, flying at 1 m
+        r = radar_up / math.sin(-(pitch + edge))
+        body = (0.0, L_R + r * math.cos(edge), radar_z + r * math.sin(edge))
+        ghost = Obstacle(0.0, r, 0.0, body, 1.0, 6.0, None, "radar_only")
+        pitched = Pose(0.0, 0.0, 0.0, -1.0, 270.0, (0.0, -1.0, 0.0), 0.0, -12.0)
+        tr = tracker()
+        assert [e.reason for e in tr.add(ghost, pitched) if isinstance(e, Rejected)] == [
+            "ground"]
+        level = Pose(0.0, 0.0, 0.0, -1.0, 270.0, (0.0, -1.0, 0.0))
+        assert [e for e in tracker().add(ghost, level) if isinstance(e, Rejected)] == []
+
     def test_height_uses_the_pose_altitude_and_the_body_height(self) -> None:
         """Standing on the ground (down = 0) a point level with the radar (0.18 m above the
         ground, H_r) is below the threshold; the same body point at 2 m is not."""

@@ -8,6 +8,7 @@ state is a :class:`VehicleState`; routes go up as :class:`Waypoint` lists turned
 
 from avoidd.flight.mission_items import MissionPlan, RawItem, Waypoint, build_mission
 from avoidd.flight.state import (
+    Attitude,
     Battery,
     FlightMode,
     GeoPosition,
@@ -21,6 +22,7 @@ from avoidd.flight.state import (
 from avoidd.flight.vehicle import OffboardSession, Vehicle
 
 __all__ = [
+    "Attitude",
     "Battery",
     "FlightMode",
     "GeoPosition",

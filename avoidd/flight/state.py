@@ -17,6 +17,9 @@ has arrived. Frames and units are MAVSDK's (and PX4's):
   obstacle's timestamp (:mod:`avoidd.perception.pose_history`). Arrival time, not PX4's
   estimate time: both streams lag the world by the link and estimator delay, which is not known
   here (``updated_s`` is the stamp of *any* field's update).
+* ``attitude``: roll and pitch in degrees (ATTITUDE, MAVSDK's ``attitude_euler``; roll
+  positive right wing down, pitch positive nose up), for placing what the body-fixed radar
+  sees (:mod:`avoidd.perception.pose_history`): a multicopter pitches 10–15° to accelerate.
 * ``mission``: MAVSDK MissionRaw progress in raw item indices; ``total`` is only known to the
   MAVSDK instance that uploaded or downloaded the mission (MAVSDK keeps it per plugin).
 """
@@ -140,6 +143,14 @@ class MissionProgress:
 
 
 @dataclass(frozen=True, slots=True)
+class Attitude:
+    """Roll and pitch in degrees (3-2-1 Tait–Bryan, as MAVSDK's ``EulerAngle``)."""
+
+    roll_deg: float
+    pitch_deg: float
+
+
+@dataclass(frozen=True, slots=True)
 class VehicleState:
     """One consistent snapshot of everything the vehicle reported."""
 
@@ -154,6 +165,7 @@ class VehicleState:
     home: GeoPosition | None = None
     home_ned: PositionNed | None = None
     heading_deg: float | None = None
+    attitude: Attitude | None = None
     mission: MissionProgress | None = None
     battery: Battery | None = None
     health: Health | None = None

@@ -80,6 +80,7 @@ from avoidd._aio import DropOldestQueue, TaskOwner, wait_for
 from avoidd.errors import FlightError
 from avoidd.flight.mission_items import MissionPlan, RawItem, Waypoint, build_mission
 from avoidd.flight.state import (
+    Attitude,
     Battery,
     FlightMode,
     GeoPosition,
@@ -358,6 +359,8 @@ class Vehicle:
              tel.unsubscribe_position_velocity_ned, self._apply_ned),
             ("heading", tel.subscribe_heading, tel.unsubscribe_heading,
              lambda h: self._update(heading_deg=float(h.heading_deg))),
+            ("attitude", tel.subscribe_attitude_euler, tel.unsubscribe_attitude_euler,
+             self._apply_attitude),
             ("flight_mode", tel.subscribe_flight_mode, tel.unsubscribe_flight_mode,
              lambda m: self._update(flight_mode=FlightMode.from_name(m.name))),
             ("armed", tel.subscribe_armed, tel.unsubscribe_armed,
@@ -395,6 +398,11 @@ class Vehicle:
         self._update(position_ned=PositionNed(p.north_m, p.east_m, p.down_m),
                      velocity_ned=VelocityNed(v.north_m_s, v.east_m_s, v.down_m_s),
                      position_ned_t_s=time.monotonic())
+
+    def _apply_attitude(self, a: Any) -> None:
+        roll, pitch = float(a.roll_deg), float(a.pitch_deg)
+        if math.isfinite(roll) and math.isfinite(pitch):
+            self._update(attitude=Attitude(roll, pitch))
 
     def _apply_home(self, h: Any) -> None:
         ned = None

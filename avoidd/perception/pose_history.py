@@ -18,20 +18,21 @@ follows is our choice.
   and so of :attr:`avoidd.perception.obstacle.Obstacle.t`.
 * **Frame.** Route-frame north/east/down metres (:class:`avoidd.planning.geo.LocalFrame` on
   the take-off point, the frame of ``SprayRun.report_obstacle``) and the heading in degrees
-  clockwise from north, as PX4 reports it.
+  clockwise from north, as PX4 reports it; roll and pitch in degrees (ATTITUDE, as last
+  received when the position arrived: PX4 sends both at 50 Hz or more).
 * **Inside the window**: linear interpolation of position (and velocity, when both ends have
   one) between the two poses around ``t``; the heading along the shorter arc (359° and 1°
-  interpolate through 0°, never through 180°). Two poses more than ``max_gap_s`` apart are a
-  telemetry dropout, not a segment: refused (``"gap"``), since over a long gap the vehicle may
-  have turned or stopped.
+  interpolate through 0°, never through 180°), roll and pitch linearly. Two poses more than
+  ``max_gap_s`` apart are a telemetry dropout, not a segment: refused (``"gap"``), since
+  over a long gap the vehicle may have turned or stopped.
 * **Outside the window**: within ``max_extrapolate_s`` (0.1 s) of the newest pose (a camera
   frame read just after the last telemetry message: half of all frames at equal rates) or of
   the oldest (a detection just before the history began), extrapolated linearly with that end
   pose's velocity (the telemetry velocity if recorded, else the difference of the two end
-  poses), the heading held (no yaw rate is known; on a row it is constant). At 8 m/s a 0.1 s
-  extrapolation with a velocity 10 % off is 8 cm. Farther out: refused, ``"too_new"`` (the
-  telemetry is late or has stopped: a detection must not be placed with a guess) or
-  ``"too_old"`` (older than anything kept). ``"empty"`` before the first pose.
+  poses), the heading and attitude held (no yaw rate is known; on a row it is constant). At
+  8 m/s a 0.1 s extrapolation with a velocity 10 % off is 8 cm. Farther out: refused,
+  ``"too_new"`` (the telemetry is late or has stopped: a detection must not be placed with a
+  guess) or ``"too_old"`` (older than anything kept). ``"empty"`` before the first pose.
 * **Bounds.** Poses older than ``horizon_s`` (2 s) before the newest are dropped, and at most
   ``max_poses`` are kept; a pose older than the newest is refused (counted in
   :attr:`PoseHistory.out_of_order`), one with the same time replaces it.
@@ -57,7 +58,8 @@ Vector3 = tuple[float, float, float]
 @dataclass(frozen=True, slots=True)
 class Pose:
     """Where the vehicle was at ``t``: route-frame metres, heading (degrees clockwise from
-    north), and optionally its velocity (north, east, down m/s)."""
+    north), optionally its velocity (north, east, down m/s), and its roll and pitch (degrees,
+    0 when the telemetry has no attitude)."""
 
     t: float
     north_m: float
@@ -65,15 +67,38 @@ class Pose:
     down_m: float
     heading_deg: float
     velocity_ned: Vector3 | None = None
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
 
     def body_to_route(self, x_right: float, y_forward: float) -> tuple[float, float]:
         """A body-frame horizontal point (Figure 2a: ``X`` right, ``Y`` to the nose) in the
-        route frame ``(north, east)``, with the vehicle level (roll and pitch are not in the
-        telemetry state; at 5° of pitch a point 20 m ahead is placed 8 cm long)."""
+        route frame ``(north, east)``, with the vehicle level (heading only)."""
         psi = math.radians(self.heading_deg)
         c, s = math.cos(psi), math.sin(psi)
         return (self.north_m + y_forward * c - x_right * s,
                 self.east_m + y_forward * s + x_right * c)
+
+    def point_to_route(self, x_right: float, y_forward: float,
+                       z_up: float) -> tuple[float, float, float]:
+        """A body-frame point (Figure 2a, Eq. 4's frame) in the route frame: ``(north, east)``
+        and its height above the body origin, through the full attitude (3-2-1: heading, pitch,
+        roll). The radar is fixed to the body, so a vehicle pitched 12° nose down to
+        accelerate looks 12° lower: its lower beam edge meets the ground 2.9 m ahead at 1.3 m
+        instead of 4.9 m, and with the vehicle taken as level that ground return would be
+        placed 0.5 m up, an obstacle."""
+        psi, theta, phi = (math.radians(a) for a in (self.heading_deg, self.pitch_deg,
+                                                     self.roll_deg))
+        cps, sps = math.cos(psi), math.sin(psi)
+        cth, sth = math.cos(theta), math.sin(theta)
+        cph, sph = math.cos(phi), math.sin(phi)
+        # FRD body axes: forward = Y, right = X, down = -Z.
+        f, r, d = y_forward, x_right, -z_up
+        north = (cps * cth * f + (cps * sth * sph - sps * cph) * r
+                 + (cps * sth * cph + sps * sph) * d)
+        east = (sps * cth * f + (sps * sth * sph + cps * cph) * r
+                + (sps * sth * cph - cps * sph) * d)
+        down = -sth * f + cth * sph * r + cth * cph * d
+        return self.north_m + north, self.east_m + east, -down
 
 
 class PoseUnavailable(LookupError):
@@ -173,7 +198,8 @@ class PoseHistory:
             velocity = (_lerp(v0[0], v1[0], u), _lerp(v0[1], v1[1], u), _lerp(v0[2], v1[2], u))
         return Pose(t, _lerp(p0.north_m, p1.north_m, u), _lerp(p0.east_m, p1.east_m, u),
                     _lerp(p0.down_m, p1.down_m, u),
-                    shortest_arc_deg(p0.heading_deg, p1.heading_deg, u), velocity)
+                    shortest_arc_deg(p0.heading_deg, p1.heading_deg, u), velocity,
+                    _lerp(p0.roll_deg, p1.roll_deg, u), _lerp(p0.pitch_deg, p1.pitch_deg, u))
 
     def _end_velocity(self, end: int) -> Vector3 | None:
         """The recorded velocity of the end pose, else the difference of the two end poses."""
@@ -212,7 +238,8 @@ def pose_from_state(state: VehicleState, route_frame: LocalFrame) -> Pose | None
     locates the vehicle; ``down`` = −altitude above home, the route frame's datum), heading
     from the same message (MAVSDK's heading is GLOBAL_POSITION_INT's ``hdg``), velocity from
     LOCAL_POSITION_NED (PX4's local axes; over one field they are the route frame's to within
-    micro-radians). None until position, heading and the stamp are all known.
+    micro-radians), roll and pitch from ATTITUDE as last received (0 before the first: level).
+    None until position, heading and the stamp are all known.
     """
     p, t, heading = state.position, state.position_t_s, state.heading_deg
     if p is None or t is None or heading is None or not math.isfinite(heading):
@@ -220,4 +247,6 @@ def pose_from_state(state: VehicleState, route_frame: LocalFrame) -> Pose | None
     north, east, _ = route_frame.to_ned(p.lat_deg, p.lon_deg)
     v = state.velocity_ned
     velocity = None if v is None else (v.north_mps, v.east_mps, v.down_mps)
-    return Pose(t, north, east, -p.rel_alt_m, heading, velocity)
+    a = state.attitude
+    roll, pitch = (0.0, 0.0) if a is None else (a.roll_deg, a.pitch_deg)
+    return Pose(t, north, east, -p.rel_alt_m, heading, velocity, roll, pitch)

@@ -83,13 +83,17 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   ``"ground"``): the radar's lower beam edge meets the ground at short range when flying low
   (Table 1: ±15°, so 7.5 m ahead at 2 m), and crops under the spray boom return too. Height =
   the pose's altitude above the take-off point (``−down``) + the body origin's height when
-  standing (``mounting.h_u_m``) + the point's body ``Z`` (Eq. 4's frame): flat ground at the
-  take-off height is assumed, as the spraying altitude itself assumes. A radar without
+  standing (``mounting.h_u_m``) + the point's height above the body origin through the pose's
+  roll and pitch (:meth:`~avoidd.perception.pose_history.Pose.point_to_route`): flat ground at
+  the take-off height is assumed, as the spraying altitude itself assumes. The attitude
+  matters: the radar is fixed to the body, and a vehicle pitched 10–15° to accelerate (or rolled
+  in a turn) puts its lower beam edge on the ground 3 m ahead at 1 m; with the vehicle taken as
+  level those returns were placed 0.3–0.6 m up, confirmed as obstacles, and held every run at
+  1 m (FPC 1) mid-detour. A radar without
   elevation places the point at its own height, so nothing is rejected that way; a wire pole's
   nearest point is level with the radar, well above the threshold.
 * Not done: merging two tracks of one obstacle (a duplicate confirmed track is an overlapping
-  disc, which is safe), roll and pitch (not in the telemetry state; at 5° of pitch a point
-  20 m ahead is placed 8 cm long), moving obstacles.
+  disc, which is safe), moving obstacles.
 """
 
 from __future__ import annotations
@@ -312,10 +316,12 @@ class Tracker:
         self.detections += 1
         t = obstacle.t
         values = (t, obstacle.range_m, obstacle.azimuth_rad, obstacle.width_m,
-                  *obstacle.position_m[:2])
+                  *obstacle.position_m)
         if not all(math.isfinite(v) for v in values):
             return [self._reject(t, "invalid", f"non-finite detection {obstacle.as_dict()}")]
-        height = -pose.down_m + self.body_height_m + obstacle.position_m[2]
+        x, y, z = obstacle.position_m
+        face_n, face_e, up = pose.point_to_route(x, y, z)
+        height = -pose.down_m + self.body_height_m + up
         if height < self.config.min_height_m:
             return [self._reject(t, "ground", f"reflecting point {height:.2f} m above the "
                                  f"ground (< tracker.min_height_m {self.config.min_height_m})")]
@@ -324,7 +330,6 @@ class Tracker:
         fused = obstacle.source == "fused"
         c = self.config
         own_width = obstacle.width_m if fused else c.radar_only_width_m
-        face_n, face_e = pose.body_to_route(obstacle.position_m[0], obstacle.position_m[1])
         bearing = math.radians(pose.heading_deg) + obstacle.azimuth_rad
         sigma = self.sigma_m(obstacle.range_m)
         sample = _Sample(face_n, face_e, math.cos(bearing), math.sin(bearing), sigma * sigma,
