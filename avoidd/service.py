@@ -66,6 +66,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,6 +103,8 @@ CLIMB_AND_DESCENT = frozenset({RunState.PREFLIGHT, RunState.ARMING, RunState.TAK
 #: A detection this much older than the run's decision to avoid did not trigger it, wall s
 #: (three camera periods at 30 fps: the obstacle was in view when the decision was taken).
 IN_VIEW_S = 0.1
+#: Detection times kept per obstacle for the latency (2 s at 30 fps: longer than any plan).
+SEEN_KEPT = 64
 #: How long the first radar frame and camera frame may take at start, wall seconds.
 DELIVERING_TIMEOUT_S = 15.0
 
@@ -271,6 +274,19 @@ class Sensing:
         raise SensorsSilentError(msg)
 
 
+def latency_origin(seen: list[float], decided: float | None) -> tuple[float | None, str]:
+    """Where a manoeuvre's latency starts (:meth:`Perception.on_avoid_start`): the newest of
+    the ``seen`` detection times *at or before the decision*, basis ``"detection"`` — the ones
+    that came in while the detour was being planned did not trigger it, and counting them
+    hid the planning time — or the decision itself, basis ``"map"``, when none is within
+    :data:`IN_VIEW_S` of it."""
+    before = [t for t in seen if decided is None or t <= decided]
+    newest = max(before, default=None)
+    if decided is not None and (newest is None or decided - newest > IN_VIEW_S):
+        return decided, "map"
+    return newest, "detection"
+
+
 class Perception:
     """Tracker, pose history and sensor health for one :class:`SprayRun` (module docstring)."""
 
@@ -285,7 +301,8 @@ class Perception:
         self.tracker = Tracker.from_vehicle(config)
         self._tasks = TaskOwner("perception", on_failure=self._failed)
         self._index: dict[int, int] = {}  # track id → the run's obstacle index
-        self._last_seen: dict[int, float] = {}  # run index → newest detection (frame time)
+        # run index → its recent detections (frame times), newest last
+        self._last_seen: dict[int, deque[float]] = {}
         self._t0 = time.monotonic()
         self._judge_health = SensorJudge(config.sensing,
                                          radar_only_width_m=config.tracker.radar_only_width_m,
@@ -334,17 +351,14 @@ class Perception:
         """The run's manoeuvre hook: planned, about to command (the stop, or offboard).
 
         The latency runs from the detection that made the run act: the newest detection of
-        the manoeuvre's obstacles when it is at most :data:`IN_VIEW_S` older than the run's
-        decision (the obstacle in view: that frame put it inside the planning horizon), else
-        from the decision itself (``basis = "map"``: an obstacle confirmed earlier and out of
-        the sensors' view now — on the next row, say — which the vehicle's own motion brought
-        inside the horizon; measuring from its last sighting, seconds ago, is no latency)."""
-        seen = [self._last_seen[i] for i in obstacles if i in self._last_seen]
-        newest = max(seen) if seen else None
-        decided = self._run.trigger_time
-        basis = "detection"
-        if decided is not None and (newest is None or decided - newest > IN_VIEW_S):
-            newest, basis = decided, "map"
+        the manoeuvre's obstacles before the decision (:func:`latency_origin`), when it is at
+        most :data:`IN_VIEW_S` older than the decision (the obstacle in view: that frame put it
+        inside the planning horizon), else from the decision itself (``basis = "map"``: an
+        obstacle confirmed earlier and out of the sensors' view now — on the next row, say —
+        which the vehicle's own motion brought inside the horizon; measuring from its last
+        sighting, seconds ago, is no latency)."""
+        newest, basis = latency_origin(
+            [t for i in obstacles for t in self._last_seen.get(i, ())], self._run.trigger_time)
         self._seen_t = newest
         self._pending = {"start": start, "obstacles": list(obstacles), "basis": basis,
                          "sense_to_command_s": self._since_seen()}
@@ -427,7 +441,8 @@ class Perception:
                     log.debug("perception.rejected", t=t, reason=reason, detail=detail)
         track_id = self.tracker.last_track_id
         if track_id is not None and track_id in self._index:
-            self._last_seen[self._index[track_id]] = obstacle.t
+            self._last_seen.setdefault(self._index[track_id],
+                                       deque(maxlen=SEEN_KEPT)).append(obstacle.t)
 
     async def _watch_health(self) -> None:
         while True:

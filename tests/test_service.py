@@ -8,7 +8,7 @@ import pytest
 
 from avoidd.config import load_vehicle
 from avoidd.config.models import SensingConfig
-from avoidd.service import Health, SensorJudge, radar_fov
+from avoidd.service import IN_VIEW_S, Health, SensorJudge, latency_origin, radar_fov
 from tests.conftest import ROOT
 
 VEHICLE = load_vehicle(ROOT / "configs" / "vehicle.toml")
@@ -109,3 +109,22 @@ def test_radar_fov_from_the_vehicle_file() -> None:
     assert fov.azimuth_half_rad == pytest.approx(math.radians(25.0))
     assert fov.elevation_half_rad == pytest.approx(math.radians(15.0))
     assert (fov.min_range_m, fov.max_range_m) == (1.0, 30.0)
+
+
+class TestLatencyOrigin:
+    """A manoeuvre's latency starts at the detection that triggered it, not a later one."""
+
+    def test_detections_during_planning_do_not_count(self) -> None:
+        # Frames at 30 fps; the run decided at 10.05; planning took 0.1 s, frames kept coming.
+        seen = [10.0 + k / 30 for k in range(8)]
+        assert latency_origin(seen, 10.05) == (pytest.approx(10.0 + 1 / 30), "detection")
+
+    def test_out_of_view_is_the_decision(self) -> None:
+        """An obstacle last seen long before the decision (confirmed on an earlier row)."""
+        assert latency_origin([3.0, 3.1], 10.0) == (10.0, "map")
+        assert latency_origin([], 10.0) == (10.0, "map")
+        assert latency_origin([10.0 - IN_VIEW_S], 10.0) == (10.0 - IN_VIEW_S, "detection")
+
+    def test_without_a_decision_time_the_newest(self) -> None:
+        assert latency_origin([1.0, 2.0], None) == (2.0, "detection")
+        assert latency_origin([], None) == (None, "detection")

@@ -79,6 +79,35 @@ class TestPathTracker:
         start_early = PathTracker(L_PATH, anticipate_s=1.0, **kw).command((0.0, 0.5))
         assert start_early.velocity == pytest.approx(start_plain.velocity)
 
+    def test_the_anticipated_slow_down_holds_over_the_corner(self) -> None:
+        """The speed sent is the lowest over the whole anticipation window: once the window
+        passes over a corner the profile at its far end rises again, but the vehicle has yet
+        to reach the corner (two close corners of a detour, at 3 m/s)."""
+        pts = [(-1.81, -29.76), (-2.0, -31.5), (2.5, -49.0), (2.5, -50.75), (-2.0, -63.11)]
+        t = PathTracker(extend(pts, (0.0, -1.0), 5.0), cruise_mps=3.0, accel_mps2=1.5,
+                        start_speed_mps=3.0, end_speed_mps=3.0, lead_m=0.3,
+                        corner_overshoot_m=0.25, response_s=1.0, anticipate_s=1.0)
+        corner_s = t._cum[3]
+        corner_v = t.speed_at(corner_s)
+        for k in range(int(corner_s / 0.05)):
+            s = 0.05 * k  # flown along the path, the last metre before the corner checked
+            c = t.command(t.point_at(s)[0])
+            if s >= corner_s - 1.0:
+                assert math.hypot(*c.velocity) <= corner_v + 1e-9
+        assert t.lowest_speed(corner_s - 1.0, corner_s + 1.0) == pytest.approx(corner_v)
+        assert t.lowest_speed(5.0, 6.0) == pytest.approx(t.speed_at(6.0))  # falling: far end
+
+    def test_the_lead_shrinks_with_the_profile(self) -> None:
+        """PX4 adds MPC_XY_P × lead to the speed: at a corner speed of a quarter of cruise
+        the carrot is a quarter as far ahead (at least a tenth of the lead)."""
+        t = PathTracker(L_PATH, cruise_mps=3.0, accel_mps2=1.0, start_speed_mps=3.0,
+                        end_speed_mps=3.0, lead_m=0.4, min_corner_fraction=0.25)
+        for e in (1.0, 3.0, 5.0, 7.0, 9.0):
+            c = t.command((0.0, e))
+            assert c.position[1] - e == pytest.approx(0.4 * t.speed_at(e) / 3.0)
+        stopped = PathTracker(L_PATH, cruise_mps=3.0, accel_mps2=1.0, lead_m=0.4)
+        assert stopped.command((0.0, 0.0)).position[1] == pytest.approx(0.04)
+
     def test_progress_never_runs_back(self) -> None:
         """Progress is monotonic, and a doubled-back path does not let it jump ahead."""
         hairpin = [(0.0, 0.0), (0.0, 10.0), (1.0, 10.0), (1.0, 0.0)]
@@ -110,3 +139,47 @@ class TestPathTracker:
 
     def test_extend(self) -> None:
         assert extend(L_PATH, (1.0, 0.0), 3.0)[-1] == (8.0, 10.0)
+
+
+class TestCrossTrackTrim:
+    """The trim learns a steady cross-track offset over the distance flown and cancels it."""
+
+    STRAIGHT = ((0.0, 0.0), (0.0, 40.0))  # east 40 m
+
+    def test_a_steady_offset_is_trimmed_out(self) -> None:
+        """A vehicle that settles 0.5 m north of its setpoint (PX4 SIH's hold offset): flown
+        through the trim, the offset from the path falls under 0.1 m within 25 m; without
+        it, it stays at 0.5 m."""
+        for gain, settled in ((0.15, 0.1), (0.0, 0.5)):
+            t = PathTracker(self.STRAIGHT, cruise_mps=3.0, accel_mps2=1.5,
+                            start_speed_mps=3.0, end_speed_mps=3.0, lead_m=0.3,
+                            trim_gain_per_m=gain)
+            north = 0.5
+            for k in range(1, 126):
+                c = t.command((north, 0.2 * k))
+                north = c.position[0] + 0.5  # the vehicle goes to its setpoint, 0.5 m off
+            assert abs(north) <= settled + 1e-9
+        assert t.trim_ne == (0.0, 0.0)
+
+    def test_no_trim_without_progress_and_within_the_limit(self) -> None:
+        """Standing still winds nothing up; far off, the trim stops at its limit; it is a
+        world-frame vector handed to the next path."""
+        t = PathTracker(self.STRAIGHT, cruise_mps=2.0, accel_mps2=1.0, trim_gain_per_m=0.15,
+                        trim_limit_m=1.0)
+        for _ in range(50):
+            t.command((3.0, 0.0))
+        stalled = t.trim_ne
+        assert stalled == pytest.approx((0.0, 0.0))
+        for k in range(1, 200):
+            t.command((3.0, 0.1 * k))
+        assert math.hypot(*t.trim_ne) == pytest.approx(1.0)
+        assert t.trim_ne[0] > 0.99  # the error was north
+        # Across the path only: a trim along the tangent would change the speed, not the line.
+        c = t.command((0.0, 24.0))
+        assert c.position[1] == pytest.approx(24.3)
+        assert c.position[0] == pytest.approx(-t.trim_ne[0])
+        handed = PathTracker([(0.0, 0.0), (10.0, 0.0)], cruise_mps=2.0, accel_mps2=1.0,
+                             start_speed_mps=2.0, trim_gain_per_m=0.15, trim_ne=(0.0, 0.6))
+        assert handed.command((1.0, 0.0)).position == pytest.approx((1.3, -0.6))
+        with pytest.raises(ValueError, match="trim"):
+            PathTracker(self.STRAIGHT, cruise_mps=2.0, accel_mps2=1.0, trim_gain_per_m=-1.0)

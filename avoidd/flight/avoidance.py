@@ -105,6 +105,9 @@ DETOUR_ACCEL_FRACTION = 0.75
 #: 3.25 m, inside the 2.5 m safety radius; with 1 s it stays outside.
 CORNER_OVERSHOOT_M = 0.25
 RESPONSE_S = 1.0
+#: The tracker's cross-track trim (trajectory.PathTracker): gain per metre flown and limit, m.
+TRIM_GAIN_PER_M = 0.15
+TRIM_LIMIT_M = 1.0
 #: The path is extended this far along the row past the rejoin point (so the feed-forward at
 #: the handover points down the row), metres.
 REJOIN_RUNOUT_M = 5.0
@@ -440,7 +443,7 @@ class AvoidanceExecutor:
                  rejoin_ne=_r(detour.rejoin_ne))
 
     def _path(self, detour: Detour, row: Row, *, cruise_mps: float,
-              start_speed: float) -> _Path:
+              start_speed: float, trim_ne: NE = (0.0, 0.0)) -> _Path:
         """The detour in PX4's frame, extended along the row past the rejoin point so that the
         carrot and the velocity feed-forward point down the row when the mission takes over."""
         pts = [self._frames.route_to_px4(*p) for p in detour.waypoints_ne]
@@ -450,7 +453,9 @@ class AvoidanceExecutor:
                               accel_mps2=DETOUR_ACCEL_FRACTION * self._cfg.airframe.max_accel_mps2,
                               start_speed_mps=start_speed, end_speed_mps=cruise_mps,
                               lead_m=CARROT_LEAD_M, corner_overshoot_m=CORNER_OVERSHOOT_M,
-                              response_s=RESPONSE_S, anticipate_s=RESPONSE_S)
+                              response_s=RESPONSE_S, anticipate_s=RESPONSE_S,
+                              trim_gain_per_m=TRIM_GAIN_PER_M, trim_limit_m=TRIM_LIMIT_M,
+                              trim_ne=trim_ne)
         return _Path(detour.waypoints_ne, tracker, rejoin_s, detour.rejoin_along_m)
 
     async def _fly(self, detour: Detour, record: DetourRecord, fly: _FlyArgs, *,
@@ -553,7 +558,7 @@ class AvoidanceExecutor:
                     assert conflict is not None
                     assert prefix is not None
                     replanned = self._take_replan(pending, conflict, record, fly, prefix,
-                                                  math.hypot(vn, ve))
+                                                  math.hypot(vn, ve), path.tracker.trim_ne)
                     pending = None
                     if replanned is not None:
                         path, conflict, retry_at = replanned, None, math.inf
@@ -590,6 +595,7 @@ class AvoidanceExecutor:
                         raise _MustBrake(self._brake_reason(conflict, "at the rejoin point"))
                     log.info("avoid.rejoin_reached", progress_m=round(cmd.progress_m, 2),
                              cross_track_m=round(cmd.cross_track_m, 2),
+                             trim_ne=_r(path.tracker.trim_ne),
                              open_conflict=None if conflict is None else conflict[0])
                     record.rejoin_ne = record.planned_ne[-1] if record.planned_ne else None
                     assert record.rejoin_ne is not None
@@ -666,7 +672,7 @@ class AvoidanceExecutor:
 
     def _take_replan(self, pending: asyncio.Task[Detour], conflict: tuple[str, int, float],
                      record: DetourRecord, fly: _FlyArgs, prefix: list[NE],
-                     speed: float) -> _Path | None:
+                     speed: float, trim_ne: NE) -> _Path | None:
         """The new path: ``prefix`` (the old path from the vehicle to the splice point), then
         the new plan from there; None when no path was found (see :meth:`_produce`)."""
         kind, obstacle, metres = conflict
@@ -685,7 +691,8 @@ class AvoidanceExecutor:
         # instead, so no jog of a fraction of a cell makes a corner the tracker slows for.
         waypoints = (*prefix, *detour.waypoints_ne[1:])
         detour = dataclasses.replace(detour, waypoints_ne=waypoints)
-        new = self._path(detour, fly.row, cruise_mps=fly.cruise_mps, start_speed=speed)
+        new = self._path(detour, fly.row, cruise_mps=fly.cruise_mps, start_speed=speed,
+                         trim_ne=trim_ne)
         record.earlier_plans.append(record.planned_ne)
         self._note_plan(record, detour, record.row_index)
         record.obstacles = [(c.x, c.y, 2 * c.radius_m) for c in fly.obstacles]

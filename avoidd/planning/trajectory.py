@@ -9,11 +9,13 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
 * **Projection.** The vehicle is projected onto the path within a window around the last
   projection (:data:`SEARCH_BACK_M` behind, :data:`SEARCH_AHEAD_M` ahead), so a path that
   doubles back on itself cannot make the tracker jump ahead or back.
-* **Setpoint.** The position setpoint is the point :attr:`lead_m` ahead of the projection, the
-  velocity feed-forward is the profile speed there along the path's tangent. PX4's position
-  loop adds ``MPC_XY_P × (setpoint − position)`` to the feed-forward, so the cross-track error
-  is pulled in and the vehicle runs slightly ahead of the profile speed by ``P × lead``; the
-  lead is kept small so that this stays a few tenths of a metre per second.
+* **Setpoint.** The position setpoint is the point :attr:`lead_m` × (profile speed / cruise,
+  at least 0.1) ahead of the projection, the velocity feed-forward is the profile speed there
+  along the path's tangent. PX4's position loop adds ``MPC_XY_P × (setpoint − position)`` to
+  the feed-forward, so the cross-track error is pulled in and the vehicle runs slightly ahead
+  of the profile speed by ``P × lead``; the lead is kept small so that this stays a few tenths
+  of a metre per second, and shrinks with the profile so that a corner taken at 0.7 m/s is
+  not flown at 1 m/s.
   Nothing here depends on time: the carrot is placed from where the vehicle *is*, so a slow
   link, a loaded companion computer or a simulator running faster than real time cannot make
   the setpoint run away from the vehicle. Convergence to within a radius of each turning point
@@ -29,10 +31,25 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   the row speed when avoiding from motion). ``end_speed_mps`` is the speed at the path's end
   (the row speed when the mission resumes there, so the vehicle need not stop). With
   ``anticipate_s`` a slow-down is commanded that much flight time early: the speed sent is the
-  lower of the profile's at the carrot and at ``anticipate_s · v`` beyond it. PX4 follows a
+  lowest of the profile's from the carrot to ``anticipate_s · v`` beyond it (the whole window:
+  the profile at its far end alone rises again once the window passes over a corner, and
+  commanded 1.6 m/s, not 0.7, a second before a 20° corner at 3 m/s, which the vehicle ran
+  0.7 m wide of), and a corner between the vehicle and its carrot at its own speed. PX4 follows a
   falling speed late (its velocity loop and the tilt it needs to brake), so a vehicle sent the
   profile itself reached a 90° corner at 2.3 m/s, not 0.3 m/s, and ran 1.2 m wide of it
   towards a tree at 5 m/s (closed loop); speeding up is never anticipated.
+* **Cross-track trim** (with ``trim_gain_per_m`` > 0). PX4 holds an offboard position
+  setpoint 0.5–0.8 m off in SIH (its EKF's velocity estimate is biased against the position's
+  rate; the position loop settles ``bias / MPC_XY_P`` away), and a steady wind-model or tuning
+  error does the same on a real airframe: along a detour that is a steady cross-track offset
+  the setpoints alone never remove. The tracker integrates the vehicle's cross-track error
+  vector (vehicle − its projection, a world-frame vector) over the *distance* flown along the
+  path — ``trim += gain · error · Δs``, never over time, so a stalled vehicle winds nothing up
+  — clamped to ``trim_limit_m``, and shifts the position setpoint by −trim across the path
+  (the part of the trim along the tangent is left out: it would only change the speed). The
+  estimate is a world-frame vector because the bias is: it carries through corners and into a
+  replanned path (``trim_ne``). Our choice: 0.15 /m (at 3 m/s an integral gain of 0.45 /s
+  against PX4's MPC_XY_P 0.95 /s, damping 0.7; at 1 m/s overdamped), limit 1 m.
 * **Done** when the projection is within :attr:`done_m` of the end.
 
 All positions are (north, east) metres in one frame, the caller's.
@@ -73,7 +90,9 @@ class PathTracker:
                  start_speed_mps: float = 0.0, end_speed_mps: float = 0.0,
                  lead_m: float = 0.3, done_m: float = 0.5,
                  min_corner_fraction: float = 0.25, corner_overshoot_m: float | None = None,
-                 response_s: float = 0.6, anticipate_s: float = 0.0) -> None:
+                 response_s: float = 0.6, anticipate_s: float = 0.0,
+                 trim_gain_per_m: float = 0.0, trim_limit_m: float = 1.0,
+                 trim_ne: NE = (0.0, 0.0)) -> None:
         pts = [points[0]]
         for p in points[1:]:
             if math.dist(p, pts[-1]) > 1e-6:
@@ -84,12 +103,18 @@ class PathTracker:
         if not (cruise_mps > 0 and accel_mps2 > 0 and lead_m >= 0 and done_m > 0):
             msg = "cruise_mps, accel_mps2 and done_m must be > 0, lead_m >= 0"
             raise ValueError(msg)
+        if not (trim_gain_per_m >= 0 and trim_limit_m >= 0):
+            msg = "trim_gain_per_m and trim_limit_m must be >= 0"
+            raise ValueError(msg)
         self.points = tuple(pts)
         self.cruise_mps = cruise_mps
         self.accel_mps2 = accel_mps2
         self.lead_m = lead_m
         self.done_m = done_m
         self.anticipate_s = max(0.0, anticipate_s)
+        self.trim_gain_per_m = trim_gain_per_m
+        self.trim_limit_m = trim_limit_m
+        self._trim = _clamp(trim_ne, trim_limit_m)
         self._cum = [0.0]
         for a, b in pairwise(pts):
             self._cum.append(self._cum[-1] + math.dist(a, b))
@@ -109,6 +134,11 @@ class PathTracker:
     def progress_m(self) -> float:
         return self._progress
 
+    @property
+    def trim_ne(self) -> NE:
+        """The cross-track trim learnt so far (module docstring), world-frame metres."""
+        return self._trim
+
     def speed_at(self, s: float) -> float:
         """The profile speed at arc length ``s``: cruise, limited by every vertex's speed and
         the acceleration to and from it (v² ≤ v_k² + 2a·|s − s_k|)."""
@@ -117,6 +147,16 @@ class PathTracker:
             v2 = min(v2, v_k * v_k + 2.0 * self.accel_mps2 * abs(s - s_k))
         # From the start the vehicle may only speed up from its current speed; before a vertex
         # it must slow down to that vertex's speed. Both are covered by |s − s_k| above.
+        return math.sqrt(max(0.0, v2))
+
+    def lowest_speed(self, s0: float, s1: float) -> float:
+        """The lowest profile speed over arc lengths ``[s0, s1]``: a vertex inside the window
+        counts at its own speed (looking only at ``s1`` would miss a corner the window
+        has already passed over, and command speed up before the vehicle reached it)."""
+        v2 = self.cruise_mps ** 2
+        for s_k, v_k in zip(self._cum, self._corner_speed, strict=True):
+            gap = 0.0 if s0 <= s_k <= s1 else min(abs(s0 - s_k), abs(s1 - s_k))
+            v2 = min(v2, v_k * v_k + 2.0 * self.accel_mps2 * gap)
         return math.sqrt(max(0.0, v2))
 
     def point_at(self, s: float) -> tuple[NE, NE]:
@@ -151,13 +191,30 @@ class PathTracker:
     def command(self, position: NE) -> Command:
         """The setpoint for a vehicle at ``position``; progress only moves forward."""
         s, cross = self.project(position)
+        advanced = max(0.0, s - self._progress)
         self._progress = max(self._progress, s)
+        if self.trim_gain_per_m > 0 and advanced > 0:
+            # The error where the vehicle is (its own projection), before the progress clamp.
+            at, _ = self.point_at(s)
+            k = self.trim_gain_per_m * advanced
+            self._trim = _clamp((self._trim[0] + k * (position[0] - at[0]),
+                                 self._trim[1] + k * (position[1] - at[1])), self.trim_limit_m)
         s = self._progress
-        target_s = min(self.length_m, s + self.lead_m)
+        # The lead adds MPC_XY_P × lead to the speed PX4 flies: scaled with the profile, so a
+        # corner taken at 0.7 m/s is not flown at 1 m/s (never under a tenth of it).
+        lead = self.lead_m * max(0.1, self.speed_at(s) / self.cruise_mps)
+        target_s = min(self.length_m, s + lead)
         target, tangent = self.point_at(target_s)
+        along = self._trim[0] * tangent[0] + self._trim[1] * tangent[1]
+        target = (target[0] - (self._trim[0] - along * tangent[0]),
+                  target[1] - (self._trim[1] - along * tangent[1]))
         speed = self.speed_at(target_s)
         if self.anticipate_s > 0:
-            speed = min(speed, self.speed_at(target_s + speed * self.anticipate_s))
+            speed = self.lowest_speed(target_s, target_s + speed * self.anticipate_s)
+            # A corner between the vehicle and its carrot is still ahead of the vehicle.
+            for s_k, v_k in zip(self._cum[1:], self._corner_speed[1:], strict=True):
+                if s <= s_k < target_s:
+                    speed = min(speed, v_k)
         done = self.length_m - s <= self.done_m
         return Command(target, (tangent[0] * speed, tangent[1] * speed), s, cross, done)
 
@@ -166,6 +223,11 @@ class PathTracker:
             if s <= self._cum[i + 1]:
                 return i
         return len(self.points) - 2
+
+
+def _clamp(v: NE, limit: float) -> NE:
+    n = math.hypot(*v)
+    return v if n <= limit else (v[0] * limit / n, v[1] * limit / n)
 
 
 def _cos_turn(a: NE, b: NE, c: NE) -> float:
