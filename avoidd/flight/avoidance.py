@@ -108,6 +108,9 @@ RESPONSE_S = 1.0
 #: The tracker's cross-track trim (trajectory.PathTracker): gain per metre flown and limit, m.
 TRIM_GAIN_PER_M = 0.15
 TRIM_LIMIT_M = 1.0
+#: A prepared detour is flown only if its start is within this distance across the row
+#: of where the vehicle would plan from, m (it flies a straight line to the start).
+PREPARED_ACROSS_M = 0.5
 #: The path is extended this far along the row past the rejoin point (so the feed-forward at
 #: the handover points down the row), metres.
 REJOIN_RUNOUT_M = 5.0
@@ -203,6 +206,8 @@ class DetourRecord:
     replans: list[dict[str, object]] = field(default_factory=list)
     #: The plans flown before the last replan (``planned_ne`` is the last).
     earlier_plans: list[list[NE]] = field(default_factory=list)
+    #: Flown from a detour planned ahead of the trigger (AvoidanceExecutor.prepare).
+    prepared: bool = False
 
     @property
     def flown_length_m(self) -> float:
@@ -231,7 +236,7 @@ class DetourRecord:
             "rejoin_ne": None if self.rejoin_ne is None else list(self.rejoin_ne),
             "trigger": self.trigger,
             "stopped_clearance_m": _num(self.stopped_clearance_m),
-            "replans": self.replans,
+            "replans": self.replans, "prepared": self.prepared,
         }
 
 
@@ -297,7 +302,8 @@ class AvoidanceExecutor:
                       time_scale: float = 1.0,
                       on_start: Callable[[Start], None] | None = None,
                       clear_past_rejoin_m: float = 0.0,
-                      brake_past_rejoin_m: float = 0.0) -> DetourRecord:
+                      brake_past_rejoin_m: float = 0.0,
+                      prepared: Detour | None = None) -> DetourRecord:
         """Plan and fly the detour on ``row_index``; returns what happened.
 
         ``from_motion``: plan from where the vehicle will be ``lead_s`` seconds of flight from
@@ -321,7 +327,9 @@ class AvoidanceExecutor:
         :meth:`_produce`. ``clear_past_rejoin_m``: the room wanted between the rejoin point
         and the next obstacle on the row (the planning horizon at cruise speed);
         ``brake_past_rejoin_m``: less room than this (the braking point) and no new plan →
-        brake now rather than rejoin into it.
+        brake now rather than rejoin into it. ``prepared``: a detour planned ahead from where
+        the vehicle was expected to be now (:meth:`prepare`), flown instead of planning when
+        :meth:`_check_prepared` finds it still good.
         """
         t0 = time.monotonic()
         row = self._route.rows[row_index]
@@ -338,8 +346,12 @@ class AvoidanceExecutor:
                                   [(c.x, c.y, 2 * c.radius_m) for c in obstacles], start="motion")
             t_plan = time.monotonic()
             try:
-                detour = await asyncio.to_thread(self._plan, ahead, row, list(obstacles),
-                                                 escape=False)
+                detour = None if prepared is None else self._check_prepared(
+                    prepared, here, ahead, fly)
+                record.prepared = detour is not None
+                if detour is None:
+                    detour = await asyncio.to_thread(self._plan, ahead, row, list(obstacles),
+                                                     escape=False)
             except NoPathError as err:
                 if not brake_if_no_path:
                     record.outcome, record.reason = "deferred", str(err)
@@ -406,6 +418,58 @@ class AvoidanceExecutor:
             record.outcome = "no_path"
         record.duration_s = time.monotonic() - t0
         return record
+
+    async def prepare(self, start: NE, row_index: int,
+                      obstacles: Sequence[Circle]) -> Detour | None:
+        """A detour from motion planned ahead, from ``start`` (where the vehicle is expected
+        to be when the run triggers it) against ``obstacles`` as known now; None when there
+        is no path from there (the trigger plans again, and defers or brakes as it must)."""
+        try:
+            return await asyncio.to_thread(self._plan, start, self._route.rows[row_index],
+                                           list(obstacles), escape=False)
+        except NoPathError as err:
+            log.info("avoid.prepare_no_path", row=row_index, start_ne=_r(start), reason=str(err))
+            return None
+
+    def _check_prepared(self, prepared: Detour, here: NE, ahead: NE,
+                        fly: _FlyArgs) -> Detour | None:
+        """``prepared`` if it can be flown from here, else None (logged: plan now).
+
+        Good when the point the vehicle plans from (``ahead``, its position ``lead_s`` on) is
+        not past the prepared start along the row and within :data:`PREPARED_ACROSS_M` of it
+        across, and the path from the vehicle through the prepared one clears every obstacle
+        known *now* — a wider or moved estimate, a newly confirmed obstacle — by the planning
+        inflation less one grid cell (the planner's own discretisation), with the room past
+        the rejoin point a fresh plan would need."""
+        row = fly.row
+        dn, de = row.direction
+        first = prepared.waypoints_ne[0]
+
+        def along_across(p: NE) -> NE:
+            rel = (p[0] - row.start_ned[0], p[1] - row.start_ned[1])
+            return rel[0] * dn + rel[1] * de, -rel[0] * de + rel[1] * dn
+
+        (s_ahead, t_ahead), (s_first, t_first) = along_across(ahead), along_across(first)
+        why = None
+        if s_ahead > s_first:
+            why = f"the vehicle is {s_ahead - s_first:.2f} m past its start"
+        elif abs(t_ahead - t_first) > PREPARED_ACROSS_M:
+            why = f"its start is {abs(t_ahead - t_first):.2f} m across from the vehicle"
+        else:
+            av = self._cfg.avoidance
+            conflict = detour_conflict(
+                [here, *prepared.waypoints_ne], row, fly.obstacles,
+                rejoin_along_m=prepared.rejoin_along_m,
+                inflation_m=self.inflation_m - av.grid_resolution_m,
+                clear_past_m=fly.clear_past_rejoin_m, resolution_m=av.grid_resolution_m)
+            if conflict is not None:
+                kind, index, metres = conflict
+                why = f"{kind} conflict with obstacle {index} ({metres:.2f} m)"
+        if why is not None:
+            log.info("avoid.prepared_stale", reason=why, action="planning now")
+            return None
+        log.info("avoid.prepared_used", start_ne=_r(first), lead_m=round(s_first - s_ahead, 2))
+        return prepared
 
     async def _wait_braked(self) -> VehicleState:
         """The vehicle state once it has stopped in Hold (or after BRAKE_TIMEOUT_S)."""

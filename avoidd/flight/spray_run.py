@@ -65,6 +65,24 @@ Choices
   faster than real time it is multiplied by ``time_scale``, because each wall second of
   avoidd's latency is that many seconds of simulated flight. Obstacles off the rows (in
   turns, transits) are not acted on yet.
+* **Prepared detours.** Planning takes 10–200 ms of wall time (the improved A* in a thread,
+  sharing the interpreter with the fusion loop), all of it latency if it starts at the
+  trigger. So while the nearest obstacle ahead on the row is within :data:`PREPARE_AHEAD_S`
+  of flight beyond the planning horizon, the detour is planned ahead
+  (:meth:`~avoidd.flight.avoidance.AvoidanceExecutor.prepare`) from the point the trigger
+  would plan from — where the vehicle will be when the obstacle reaches the horizon (or the
+  retry point of a deferred plan), ``lead_s`` of flight on, plus :data:`PREPARE_SLACK_S` —
+  against the obstacles known then; one plan at a time, made again when the obstacles or that
+  point have changed and the last one is done (the newest finished one is kept meanwhile).
+  After a deferral (no path from motion yet) the preparation is for a retry
+  :data:`PREPARE_DEFER_M` closer, and the retries before it are dropped (each would plan anew
+  at the trigger; inside the braking point the vehicle brakes, preparation or not). At the
+  trigger the executor flies it only if the vehicle has not passed its start, is
+  within :data:`~avoidd.flight.avoidance.PREPARED_ACROSS_M` of it across the row, and the
+  path still clears every obstacle known *now* (:meth:`~avoidd.flight.avoidance.
+  AvoidanceExecutor._check_prepared`); otherwise it plans then, as without preparation. The
+  detour's record says which (``prepared``). A preparation still running at the trigger or
+  at the end of the run is cancelled and awaited.
 * **After the detour** the next not-yet-passed item on the row (:func:`~avoidd.planning.
   coverage.next_item_on_row`, at least one acceptance diameter ahead of the rejoin point)
   becomes current, the pump goes back on and the mission resumes — straight from offboard,
@@ -134,7 +152,7 @@ from avoidd.flight.mission_items import MissionPlan, Waypoint
 from avoidd.flight.state import FlightMode, PositionNed, VehicleState
 from avoidd.flight.vehicle import Vehicle
 from avoidd.planning.coverage import Route, next_item_on_row, plan_route
-from avoidd.planning.detour import warning_distance_m
+from avoidd.planning.detour import Detour, warning_distance_m
 from avoidd.planning.geo import LocalFrame
 from avoidd.planning.raster import Circle, inflation_m
 
@@ -153,6 +171,15 @@ ROW_ITEM_SPACING_M = 5.0
 DEFER_STEP_M = 1.0
 #: Route item kinds that get the small acceptance radius (see :func:`plan_spray_route`).
 ROW_ENDS = frozenset({"row_start", "row_end"})
+#: Prepared detours (module docstring): planned when the nearest obstacle ahead is within
+#: this much flight time beyond the planning horizon, s; the plan starts PREPARE_SLACK_S of
+#: flight further on than execute() would plan from at the trigger; it is made again when the
+#: vehicle would plan from past its start, or more than PREPARE_MOVED_M short of it, m.
+PREPARE_AHEAD_S = 2.0
+PREPARE_SLACK_S = 0.3
+PREPARE_MOVED_M = 2.0
+#: After a deferred plan the preparation is for the retry this much closer, m.
+PREPARE_DEFER_M = 3.0
 #: The mission monitor's period, wall-clock seconds (50 Hz, the telemetry cap).
 MONITOR_PERIOD_S = 0.02
 #: The vehicle must stand this close to the route's take-off point to start, metres.
@@ -296,6 +323,31 @@ def _no_beat() -> None:
     pass
 
 
+@dataclass(frozen=True, slots=True)
+class _RowAhead:
+    """What :meth:`SprayRun._row_ahead` finds: the row, the vehicle along and across it (m),
+    its speed, the braking point and horizon at the speed that counts, and ``(obstacle index,
+    surface distance ahead)`` of each obstacle on the row ahead."""
+
+    row_index: int
+    s_here: float
+    across_m: float
+    speed_mps: float
+    warning_m: float
+    horizon_m: float
+    obstacles: list[tuple[int, float]]
+
+
+@dataclass(frozen=True, slots=True)
+class _Prepared:
+    """A detour being planned (or planned) ahead of its trigger."""
+
+    row_index: int
+    s_start: float
+    obstacles: tuple[Circle, ...]
+    task: asyncio.Task[Detour | None]
+
+
 class SprayRun:
     """One spray run over ``route`` (see the module docstring)."""
 
@@ -325,6 +377,7 @@ class SprayRun:
         self._trigger: dict[str, float] = {}
         self._trigger_t: float | None = None
         self._retry_ahead_m = math.inf
+        self._just_deferred = False  # a deferral's retry not yet moved by _prepare
         self._state = RunState.PREFLIGHT
         self._fingerprint = route_fingerprint(route)
         self._next = 0
@@ -332,6 +385,8 @@ class SprayRun:
         self._frames: Frames | None = None
         self._obstacles: list[Circle] = []
         self._handled: set[tuple[int, int]] = set()  # (obstacle index, row)
+        self._prepared: _Prepared | None = None  # the newest preparation (module docstring)
+        self._ready: tuple[int, Detour] | None = None  # (row, detour) of the newest finished
         safety_radius = inflation_m(config.airframe.wheelbase_m,
                                     config.avoidance.safety_margin_m)
         self._inflation = planning_inflation_m(config)
@@ -708,6 +763,12 @@ class SprayRun:
 
     async def _fly_mission(self) -> str:
         """Monitor the mission until finished; run avoidance; returns why it ended."""
+        try:
+            return await self._monitor_mission()
+        finally:
+            await self._take_prepared(-1)  # a preparation still running is not needed now
+
+    async def _monitor_mission(self) -> str:
         plan = self._plan
         assert plan is not None
         deadline = time.monotonic() + MISSION_TIMEOUT_S
@@ -736,6 +797,7 @@ class SprayRun:
                 if ended is not None:
                     return ended
                 continue
+            self._prepare(s)
             if time.monotonic() > deadline:
                 raise FlightError("mission", "TIMEOUT", f"not finished in {MISSION_TIMEOUT_S} s")
             self._wake.clear()
@@ -899,9 +961,9 @@ class SprayRun:
             return None
         return row
 
-    def _obstacle_ahead(self, s: VehicleState) -> tuple[int, list[int], bool] | None:
-        """``(row, obstacles, late)`` when obstacles on the row being sprayed are inside the
-        planning horizon; ``late`` when one is already inside the braking point."""
+    def _row_ahead(self, s: VehicleState) -> _RowAhead | None:
+        """The row being sprayed, where the vehicle is along it, and every obstacle not yet
+        handled on it whose inflated disc touches the row's corridor ahead of the vehicle."""
         if not self._obstacles or self._frames is None:
             return None
         row_index = self._current_row_leg(s)
@@ -910,19 +972,16 @@ class SprayRun:
             return None
         row = self._route.rows[row_index]
         dn, de = row.direction
-        s_here = (here[0] - row.start_ned[0]) * dn + (here[1] - row.start_ned[1]) * de
+        rel = (here[0] - row.start_ned[0], here[1] - row.start_ned[1])
+        s_here = rel[0] * dn + rel[1] * de
         speed = 0.0 if s.velocity_ned is None else s.velocity_ned.ground_speed_mps
         # The leg's commanded speed too: a vehicle still speeding up reaches it during the
         # latency and brakes from there (at 6 m/s, braking at the braking point of 3.9 m/s left
         # 0.24 m in the fitted simulator).
         items = self._route.items_on_row(row_index)
         margin_speed = max(speed, self._route.items[items.start].speed_mps)
-        warning = self.warning_distance(margin_speed)
-        horizon = self.planning_horizon(margin_speed)
         corridor = self._inflation + self._cfg.avoidance.grid_resolution_m
-        hits: list[int] = []
-        late = False
-        nearest = math.inf
+        ahead: list[tuple[int, float]] = []
         for i, ob in enumerate(self._obstacles):
             if (i, row_index) in self._handled:
                 continue
@@ -931,22 +990,111 @@ class SprayRun:
             across = -rel_n * de + rel_e * dn
             if abs(across) > ob.radius_m + corridor or along + ob.radius_m < s_here:
                 continue
-            ahead = along - ob.radius_m - s_here
-            if ahead <= (horizon if self._from_motion else warning):
-                if ahead > warning and ahead > self._retry_ahead_m:
+            ahead.append((i, along - ob.radius_m - s_here))
+        return _RowAhead(row_index, s_here, -rel[0] * de + rel[1] * dn, speed,
+                         self.warning_distance(margin_speed),
+                         self.planning_horizon(margin_speed), ahead)
+
+    def _obstacle_ahead(self, s: VehicleState) -> tuple[int, list[int], bool] | None:
+        """``(row, obstacles, late)`` when obstacles on the row being sprayed are inside the
+        planning horizon; ``late`` when one is already inside the braking point."""
+        r = self._row_ahead(s)
+        if r is None:
+            return None
+        hits: list[int] = []
+        late = False
+        nearest = math.inf
+        for i, ahead in r.obstacles:
+            if ahead <= (r.horizon_m if self._from_motion else r.warning_m):
+                if ahead > r.warning_m and ahead > self._retry_ahead_m:
                     continue  # a deferred plan: not yet DEFER_STEP_M closer
                 hits.append(i)
-                late = late or ahead <= warning or not self._from_motion
+                late = late or ahead <= r.warning_m or not self._from_motion
                 nearest = min(nearest, ahead)
-                log.info("run.obstacle_ahead", obstacle=i, row=row_index,
-                         surface_ahead_m=round(ahead, 2), warning_m=round(warning, 2),
-                         horizon_m=round(horizon, 2), speed_mps=round(speed, 2))
+                log.info("run.obstacle_ahead", obstacle=i, row=r.row_index,
+                         surface_ahead_m=round(ahead, 2), warning_m=round(r.warning_m, 2),
+                         horizon_m=round(r.horizon_m, 2), speed_mps=round(r.speed_mps, 2))
         if not hits:
             return None
         self._trigger_t = time.monotonic()
-        self._trigger = {"surface_ahead_m": round(nearest, 3), "warning_m": round(warning, 3),
-                         "horizon_m": round(horizon, 3), "speed_mps": round(speed, 3)}
-        return (row_index, hits, late)
+        self._trigger = {"surface_ahead_m": round(nearest, 3), "warning_m": round(r.warning_m, 3),
+                         "horizon_m": round(r.horizon_m, 3),
+                         "speed_mps": round(r.speed_mps, 3)}
+        return (r.row_index, hits, late)
+
+    def _prepare(self, s: VehicleState) -> None:
+        """Plan the next detour before it is due (module docstring, "Prepared detours")."""
+        if not self._from_motion or self._frames is None:
+            return
+        r = self._row_ahead(s)
+        if r is None or not r.obstacles:
+            return
+        nearest = min(ahead for _i, ahead in r.obstacles)
+        # The next trigger: the horizon, or the retry point of a deferred plan — just after
+        # a deferral, PREPARE_DEFER_M closer than that (the retries in between are dropped:
+        # each would plan anew, and none would leave a prepared plan the time to finish).
+        trigger_m = min(r.horizon_m, max(r.warning_m, self._retry_ahead_m))
+        p = self._prepared
+        if p is not None and not p.task.done():
+            return  # one plan at a time; the newest obstacles go into the next one
+        self._keep_ready(p)
+        deferred = self._just_deferred
+        if deferred:
+            trigger_m = max(r.warning_m, trigger_m - PREPARE_DEFER_M)
+        if nearest <= trigger_m or nearest > trigger_m + r.speed_mps * PREPARE_AHEAD_S:
+            return
+        obstacles = tuple(self._obstacles)
+        # Where execute() will plan from: the vehicle at the trigger, ``lead_s`` of flight on,
+        # and PREPARE_SLACK_S more (the trigger may come a monitor period late).
+        lead_s = (self._cfg.avoidance.latency_s * self._time_scale + PREPARE_SLACK_S)
+        s_start = r.s_here + (nearest - trigger_m) + r.speed_mps * lead_s
+        # The last one stands while its start is still ahead of where the vehicle will plan
+        # from, by no more than PREPARE_MOVED_M (a start further on only lengthens the
+        # straight run into the detour; _check_prepared judges it at the trigger).
+        if (p is not None and p.row_index == r.row_index and p.obstacles == obstacles
+                and p.s_start - PREPARE_MOVED_M <= s_start <= p.s_start):
+            return
+        row = self._route.rows[r.row_index]
+        dn, de = row.direction
+        start = (row.start_ned[0] + s_start * dn - r.across_m * de,
+                 row.start_ned[1] + s_start * de + r.across_m * dn)
+        executor = self._executor()
+        log.info("run.prepare", row=r.row_index, start_ne=(round(start[0], 2), round(start[1], 2)),
+                 trigger_m=round(trigger_m, 2), obstacles=len(obstacles))
+        task = asyncio.create_task(executor.prepare(start, r.row_index, obstacles),
+                                   name="run:prepare")
+        self._prepared = _Prepared(r.row_index, s_start, obstacles, task)
+        if deferred:
+            self._retry_ahead_m, self._just_deferred = trigger_m, False
+
+    def _keep_ready(self, p: _Prepared | None) -> None:
+        """A finished preparation with a detour becomes the one ready for the trigger (the
+        newest finished one wins); a failed one is logged."""
+        if p is None or not p.task.done() or p.task.cancelled():
+            return
+        err = p.task.exception()
+        if err is not None:
+            log.warning("run.prepare_failed", row=p.row_index, error=repr(err),
+                        action="planning at the trigger")
+        elif (detour := p.task.result()) is not None:
+            self._ready = (p.row_index, detour)
+
+    async def _take_prepared(self, row_index: int) -> Detour | None:
+        """The prepared detour for ``row_index`` if one is ready (never waits for one); a
+        preparation still running is cancelled and awaited."""
+        p, self._prepared = self._prepared, None
+        if p is not None and not p.task.done():
+            p.task.cancel()
+            await asyncio.wait({p.task})
+        self._keep_ready(p)
+        ready, self._ready = self._ready, None
+        return ready[1] if ready is not None and ready[0] == row_index else None
+
+    def _executor(self) -> AvoidanceExecutor:
+        assert self._frames is not None
+        return AvoidanceExecutor(self._v, self._route, self._cfg, self._frames,
+                                 field_cfg=self._field, pump_actuator=PUMP_ACTUATOR,
+                                 pump_off=PUMP_OFF, before_setpoint=self._before_setpoint)
 
     async def _avoid(self, row_index: int, hits: list[int], late: bool) -> str | None:
         """One manoeuvre; None when the mission resumed, else why the run ended (held)."""
@@ -958,9 +1106,8 @@ class SprayRun:
                 self._on_avoid_start(self._avoiding, start)
             self._enter(RunState.AVOIDING, row=row_index, obstacles=hits, start=start)
 
-        executor = AvoidanceExecutor(self._v, self._route, self._cfg, self._frames,
-                                     field_cfg=self._field, pump_actuator=PUMP_ACTUATOR,
-                                     pump_off=PUMP_OFF, before_setpoint=self._before_setpoint)
+        prepared = await self._take_prepared(row_index)
+        executor = self._executor()
         row = self._route.rows[row_index]
         items = self._route.items_on_row(row_index)
         cruise = self._route.items[items.start].speed_mps
@@ -978,7 +1125,7 @@ class SprayRun:
 
         record = await executor.execute(
             row_index, self._obstacles, cruise_mps=cruise, rejoin=rejoin, from_motion=not late,
-            brake_if_no_path=False, on_start=started,
+            brake_if_no_path=False, on_start=started, prepared=prepared,
             lead_s=self._cfg.avoidance.latency_s * self._time_scale, time_scale=self._time_scale,
             clear_past_rejoin_m=self.planning_horizon(cruise),
             brake_past_rejoin_m=self.warning_distance(cruise))
@@ -988,10 +1135,11 @@ class SprayRun:
             # No path from here yet (e.g. the rejoin point beyond the grid): fly on and plan
             # again DEFER_STEP_M closer; inside the braking point the vehicle brakes first.
             self._retry_ahead_m = self._trigger["surface_ahead_m"] - DEFER_STEP_M
+            self._just_deferred = True
             log.info("run.avoid_deferred", row=row_index, obstacles=hits, reason=record.reason,
                      retry_at_m=round(self._retry_ahead_m, 2))
             return None
-        self._retry_ahead_m = math.inf
+        self._retry_ahead_m, self._just_deferred = math.inf, False
         self.metrics.detours.append(record)
         if record.outcome != "flown":
             reason = f"avoidance {record.outcome}: {record.reason}"
