@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -9,9 +10,10 @@ import pytest
 
 from avoidd.config import load_vehicle
 from avoidd.flight import Vehicle
-from avoidd.flight.avoidance import DetourRecord, Frames
+from avoidd.flight.avoidance import AvoidanceExecutor, DetourRecord, Frames, _FlyArgs
 from avoidd.flight.spray_run import RunState, SprayRun, plan_spray_route
 from avoidd.planning.geo import LocalFrame
+from avoidd.planning.raster import Circle
 from sitl.vehicle.harness import SimVehicle
 from tests.test_spray_run import HOME, SPEED, row_point, small_field
 
@@ -53,6 +55,54 @@ class TestDetourRecord:
         doc = rec.as_dict()
         assert doc["max_offset_m"] == pytest.approx(0.4)
         assert DetourRecord(0, (0.0, 0.0), []).as_dict()["max_offset_m"] is None
+
+
+class TestPreparedDetour:
+    """A detour planned ahead is flown only while it is still good (_check_prepared)."""
+
+    @staticmethod
+    def setup() -> tuple[AvoidanceExecutor, _FlyArgs, list[Circle], tuple[float, float]]:
+        cfg = load_vehicle(ROOT / "configs" / "vehicle.toml")
+        field = small_field(length_m=60.0)
+        route = plan_spray_route(field, cfg)
+        frames = Frames(route.frame, route.frame)
+        ex = AvoidanceExecutor(Vehicle("udpin://0.0.0.0:1"), route, cfg, frames,
+                               field_cfg=field)
+        pole = Circle(*row_point(route, 0, 30.0), 0.3)
+
+        async def rejoin(_ne: tuple[float, float]) -> None:
+            raise AssertionError
+
+        fly = _FlyArgs(route.rows[0], [pole], 2.0, rejoin, 1.0, 0.2, 8.0, 6.0)
+        return ex, fly, [pole], row_point(route, 0, 18.0)
+
+    def test_good_when_ahead_and_clear(self) -> None:
+        ex, fly, obstacles, start = self.setup()
+        detour = ex._plan(start, fly.row, obstacles, escape=False)
+        here = row_point(ex._route, 0, 17.0)
+        assert ex._check_prepared(detour, here, row_point(ex._route, 0, 17.6), fly) is detour
+
+    def test_stale_when_passed_or_beside_its_start(self) -> None:
+        ex, fly, obstacles, start = self.setup()
+        detour = ex._plan(start, fly.row, obstacles, escape=False)
+        here = row_point(ex._route, 0, 17.8)
+        assert ex._check_prepared(detour, here, row_point(ex._route, 0, 18.3), fly) is None
+        beside = (start[0] + 0.8, start[1])  # rows run east-west: 0.8 m across
+        assert ex._check_prepared(detour, here, beside, fly) is None
+
+    def test_stale_when_the_obstacles_changed(self) -> None:
+        """The tracker refined the pole to a 3 m crown, or confirmed a second obstacle on the
+        prepared path: plan again."""
+        ex, fly, obstacles, start = self.setup()
+        detour = ex._plan(start, fly.row, obstacles, escape=False)
+        here, ahead = row_point(ex._route, 0, 17.0), row_point(ex._route, 0, 17.6)
+        pole = obstacles[0]
+        wider = dataclasses.replace(fly, obstacles=[Circle(pole.x, pole.y, 1.5)])
+        assert ex._check_prepared(detour, here, ahead, wider) is None
+        apex = max(detour.waypoints_ne, key=lambda p: abs(p[0] - pole.x))
+        second = dataclasses.replace(fly, obstacles=[pole, Circle(apex[0], apex[1], 0.3)])
+        assert ex._check_prepared(detour, here, ahead, second) is None
+        assert ex._check_prepared(detour, here, ahead, fly) is detour
 
 
 @pytest.mark.flight

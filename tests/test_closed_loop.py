@@ -89,6 +89,10 @@ def test_obstacles_found_by_the_sensors_and_avoided(clean: Assessment) -> None:
     # half width: a second, smaller detour there.
     assert {d["start"] for d in o.metrics["detours"]} == {"motion"}
     assert o.metrics["detours"][0]["row"] == 0
+    # Row 0's detour was planned ahead while the pole was still beyond the horizon (SprayRun
+    # "Prepared detours"): at the trigger it was checked against the obstacles then, and flown.
+    assert o.metrics["detours"][0]["prepared"] is True
+    assert o.log_events("avoid.prepared_used")
     assert o.sim_event_kinds()[-1] in ("disarmed", "landed")
     latencies = o.metrics["perception"]["latencies"]
     assert latencies
