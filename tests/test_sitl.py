@@ -602,11 +602,15 @@ class TestWire:
             time.sleep(0.02)
         assert gcs.set_mode(NavState.OFFBOARD) == ACCEPTED
         t_end = time.monotonic() + 1.0
+        beats: list[NavState] = []
         while time.monotonic() < t_end:  # stream at 50 Hz wall (10 Hz simulated)
             gcs.setpoint(2.0, 0.0, -3.0)
-            gcs.receive(0.02)
+            beats += [_mode_of(m) for m in gcs.receive(0.02) if m.get_type() == "HEARTBEAT"]
+        # The mode is read from the heartbeats that came *while* streaming: one awaited after
+        # the stream stopped may already be the fallback (COM_OF_LOSS_T is 0.2 s of wall time).
+        assert beats
+        assert beats[-1] is NavState.OFFBOARD
         gcs.clear()
-        assert _mode_of(gcs.expect("HEARTBEAT")) is NavState.OFFBOARD
         stopped = time.monotonic()
         hb = gcs.expect("HEARTBEAT", timeout=3.0, custom_mode=NavState.AUTO_LOITER.custom_mode)
         took = time.monotonic() - stopped
