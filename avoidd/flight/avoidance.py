@@ -106,8 +106,11 @@ DETOUR_ACCEL_FRACTION = 0.75
 CORNER_OVERSHOOT_M = 0.25
 RESPONSE_S = 1.0
 #: The tracker's cross-track trim (trajectory.PathTracker): gain per metre flown and limit, m.
+#: The limit is the tracking allowance (defined below): a trim learnt against an offset that
+#: then vanishes (an EKF reset) moves the vehicle off the path by at most what the planning
+#: inflation already keeps for tracking, never into the safety radius.
 TRIM_GAIN_PER_M = 0.15
-TRIM_LIMIT_M = 1.0
+TRIM_LIMIT_M = 0.5
 #: A prepared detour is flown only if its start is within this distance across the row
 #: of where the vehicle would plan from, m (it flies a straight line to the start).
 PREPARED_ACROSS_M = 0.5

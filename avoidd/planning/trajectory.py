@@ -49,7 +49,8 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   (the part of the trim along the tangent is left out: it would only change the speed). The
   estimate is a world-frame vector because the bias is: it carries through corners and into a
   replanned path (``trim_ne``). Our choice: 0.15 /m (at 3 m/s an integral gain of 0.45 /s
-  against PX4's MPC_XY_P 0.95 /s, damping 0.7; at 1 m/s overdamped), limit 1 m.
+  against PX4's MPC_XY_P 0.95 /s, damping 0.7; at 1 m/s overdamped); the flight layer limits
+  it to its tracking allowance (0.5 m, :data:`avoidd.flight.avoidance.TRIM_LIMIT_M`).
 * **Done** when the projection is within :attr:`done_m` of the end.
 
 All positions are (north, east) metres in one frame, the caller's.
