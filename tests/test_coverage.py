@@ -623,3 +623,10 @@ class TestValidation:
         bowtie = [(0.0, 0.0), (10.0, 10.0), (10.0, 0.0), (0.0, 10.0)]
         with pytest.raises(ValueError, match="self-intersecting"):
             plan_rows(bowtie, swath_width_m=2.0, row_heading_deg=0.0)
+
+
+def test_row_along_across() -> None:
+    """Along from the row's start, across positive to the right of the flying direction."""
+    west = Row(0, 0, (2.0, 10.0), (2.0, -30.0))  # flown westwards: north is to the right
+    assert west.along_across(3.0, 4.0) == pytest.approx((6.0, 1.0))
+    assert west.along_across(2.0, 12.0) == pytest.approx((-2.0, 0.0))

@@ -445,14 +445,8 @@ class AvoidanceExecutor:
         inflation less one grid cell (the planner's own discretisation), with the room past
         the rejoin point a fresh plan would need."""
         row = fly.row
-        dn, de = row.direction
         first = prepared.waypoints_ne[0]
-
-        def along_across(p: NE) -> NE:
-            rel = (p[0] - row.start_ned[0], p[1] - row.start_ned[1])
-            return rel[0] * dn + rel[1] * de, -rel[0] * de + rel[1] * dn
-
-        (s_ahead, t_ahead), (s_first, t_first) = along_across(ahead), along_across(first)
+        (s_ahead, t_ahead), (s_first, t_first) = row.along_across(*ahead), row.along_across(*first)
         why = None
         if s_ahead > s_first:
             why = f"the vehicle is {s_ahead - s_first:.2f} m past its start"

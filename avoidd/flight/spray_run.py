@@ -65,7 +65,7 @@ Choices
   faster than real time it is multiplied by ``time_scale``, because each wall second of
   avoidd's latency is that many seconds of simulated flight. Obstacles off the rows (in
   turns, transits) are not acted on yet.
-* **Prepared detours.** Planning takes 10–200 ms of wall time (the improved A* in a thread,
+* **Prepared detours.** Planning takes 10–270 ms of wall time (the improved A* in a thread,
   sharing the interpreter with the fusion loop), all of it latency if it starts at the
   trigger. So while the nearest obstacle ahead on the row is within :data:`PREPARE_AHEAD_S`
   of flight beyond the planning horizon, the detour is planned ahead
@@ -971,9 +971,7 @@ class SprayRun:
         if row_index is None or here is None:
             return None
         row = self._route.rows[row_index]
-        dn, de = row.direction
-        rel = (here[0] - row.start_ned[0], here[1] - row.start_ned[1])
-        s_here = rel[0] * dn + rel[1] * de
+        s_here, across_here = row.along_across(*here)
         speed = 0.0 if s.velocity_ned is None else s.velocity_ned.ground_speed_mps
         # The leg's commanded speed too: a vehicle still speeding up reaches it during the
         # latency and brakes from there (at 6 m/s, braking at the braking point of 3.9 m/s left
@@ -985,13 +983,11 @@ class SprayRun:
         for i, ob in enumerate(self._obstacles):
             if (i, row_index) in self._handled:
                 continue
-            rel_n, rel_e = ob.x - row.start_ned[0], ob.y - row.start_ned[1]
-            along = rel_n * dn + rel_e * de
-            across = -rel_n * de + rel_e * dn
+            along, across = row.along_across(ob.x, ob.y)
             if abs(across) > ob.radius_m + corridor or along + ob.radius_m < s_here:
                 continue
             ahead.append((i, along - ob.radius_m - s_here))
-        return _RowAhead(row_index, s_here, -rel[0] * de + rel[1] * dn, speed,
+        return _RowAhead(row_index, s_here, across_here, speed,
                          self.warning_distance(margin_speed),
                          self.planning_horizon(margin_speed), ahead)
 
@@ -1148,12 +1144,9 @@ class SprayRun:
         rejoin_ne = record.rejoin_ne
         assert rejoin_ne is not None
         assert resumed_at
-        dn, de = row.direction
-        rejoin_along = ((rejoin_ne[0] - row.start_ned[0]) * dn
-                        + (rejoin_ne[1] - row.start_ned[1]) * de)
+        rejoin_along, _ = row.along_across(*rejoin_ne)
         for i, ob in enumerate(self._obstacles):
-            along = (ob.x - row.start_ned[0]) * dn + (ob.y - row.start_ned[1]) * de
-            if along < rejoin_along:
+            if row.along_across(ob.x, ob.y)[0] < rejoin_along:
                 self._handled.add((i, row_index))
         self._enter(RunState.MISSION, next_item=resumed_at[0], start=record.start,
                     detour_length_m=round(record.flown_length_m, 2))

@@ -148,6 +148,13 @@ class Row:
         return ((self.end_ned[0] - self.start_ned[0]) / length,
                 (self.end_ned[1] - self.start_ned[1]) / length)
 
+    def along_across(self, north: float, east: float) -> NE:
+        """A point's distance along the row from its start, and across it (positive to the
+        right of the flying direction)."""
+        dn, de = self.direction
+        rel_n, rel_e = north - self.start_ned[0], east - self.start_ned[1]
+        return rel_n * dn + rel_e * de, -rel_n * de + rel_e * dn
+
 
 @dataclass(frozen=True, slots=True)
 class RouteWaypoint:
