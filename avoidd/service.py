@@ -365,6 +365,12 @@ class Perception:
         if start == "stop":  # the first avoidance command is the stop itself
             self._close_latency(None)
 
+    def on_first_setpoint(self) -> None:
+        """The first setpoint of a manoeuvre from motion has been handed to MAVSDK (the
+        mode change to offboard is still to be commanded): ``sense_to_first_setpoint_s``."""
+        if self._pending is not None:
+            self._pending["sense_to_first_setpoint_s"] = self._since_seen()
+
     async def before_setpoint(self, index: int, _target: PositionNed) -> None:
         """The run's setpoint hook: the first setpoint of a manoeuvre from motion closes its
         latency (offboard is then running: the first setpoint was acknowledged)."""
@@ -531,6 +537,10 @@ def new_run(sensing: Sensing, vehicle: Vehicle, route: Route, vehicle_cfg: Vehic
         if perception is not None:
             await perception.before_setpoint(index, target)
 
+    def first_setpoint() -> None:
+        if perception is not None:
+            perception.on_first_setpoint()
+
     def started(obstacles: tuple[int, ...], start: str) -> None:
         if perception is not None:
             perception.on_avoid_start(obstacles, start)
@@ -539,7 +549,8 @@ def new_run(sensing: Sensing, vehicle: Vehicle, route: Route, vehicle_cfg: Vehic
 
     run = SprayRun(vehicle, route, vehicle_cfg, field_cfg=field_cfg, progress_path=progress,
                    metrics_path=metrics, fresh=fresh, time_scale=time_scale,
-                   before_setpoint=hook, on_avoid_start=started, heartbeat=heartbeat)
+                   before_setpoint=hook, on_avoid_start=started, heartbeat=heartbeat,
+                   on_first_setpoint=first_setpoint)
     perception = Perception(sensing, vehicle, run, vehicle_cfg, time_scale=time_scale)
     return run, perception
 

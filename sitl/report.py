@@ -67,11 +67,21 @@ class Assessment:
 
     @property
     def latencies_s(self) -> list[float]:
+        """Per manoeuvre, sense to the first avoidance setpoint sent (the issue's measure;
+        for a stop-first manoeuvre the stop command)."""
+        return self._latencies("sense_to_first_setpoint_s", "sense_to_setpoint_s",
+                               "sense_to_command_s")
+
+    @property
+    def offboard_latencies_s(self) -> list[float]:
+        """Per manoeuvre from motion, sense to offboard running on that setpoint (PX4's
+        acknowledgement of the mode change included)."""
+        return self._latencies("sense_to_setpoint_s")
+
+    def _latencies(self, *keys: str) -> list[float]:
         out = []
         for entry in self.outcome.metrics.get("perception", {}).get("latencies", []):
-            v = entry.get("sense_to_setpoint_s")
-            if v is None:
-                v = entry.get("sense_to_command_s")
+            v = next((entry[k] for k in keys if entry.get(k) is not None), None)
             if v is not None:
                 out.append(float(v))
         return out

@@ -56,6 +56,16 @@ class TestDetourRecord:
         assert doc["max_offset_m"] == pytest.approx(0.4)
         assert DetourRecord(0, (0.0, 0.0), []).as_dict()["max_offset_m"] is None
 
+    def test_offset_behind_the_start_is_measured_across_the_first_leg(self) -> None:
+        """A detour from motion starts where the vehicle will be: samples behind the start
+        on the line it came along are lag, not offset; beside that line they count."""
+        rec = DetourRecord(0, (0.0, 0.0), [])
+        rec.planned_ne = [(0.0, 0.0), (0.0, 10.0)]
+        rec.flown_ne = [(0.0, -0.8), (0.1, 5.0)]
+        assert rec.max_offset_m == pytest.approx(0.1)
+        rec.flown_ne = [(0.3, -0.8), (0.1, 5.0)]
+        assert rec.max_offset_m == pytest.approx(0.3)
+
 
 class TestPreparedDetour:
     """A detour planned ahead is flown only while it is still good (_check_prepared)."""
@@ -83,10 +93,13 @@ class TestPreparedDetour:
         assert ex._check_prepared(detour, here, row_point(ex._route, 0, 17.6), fly) is detour
 
     def test_stale_when_passed_or_beside_its_start(self) -> None:
+        """Past the start by more than PREPARED_PAST_M (a few decimetres are a trigger a
+        tick late: still good), or beside it: plan again."""
         ex, fly, obstacles, start = self.setup()
         detour = ex._plan(start, fly.row, obstacles, escape=False)
         here = row_point(ex._route, 0, 17.8)
-        assert ex._check_prepared(detour, here, row_point(ex._route, 0, 18.3), fly) is None
+        assert ex._check_prepared(detour, here, row_point(ex._route, 0, 18.3), fly) is detour
+        assert ex._check_prepared(detour, here, row_point(ex._route, 0, 18.6), fly) is None
         beside = (start[0] + 0.8, start[1])  # rows run east-west: 0.8 m across
         assert ex._check_prepared(detour, here, beside, fly) is None
 

@@ -137,3 +137,33 @@ class TestPlannerBenchmark:
         assert row["methods"]["traditional"]["gap_max_pct"] == pytest.approx(0.0, abs=1e-6)
         absent = planner_bench.movingai(tmp_path / "absent", 5, 1)
         assert absent["skipped"].startswith("no MovingAI")
+
+
+class TestFlightTargets:
+    """avoidd bench flight's targets (pure, on made-up rows)."""
+
+    @staticmethod
+    def row(**kw: object) -> dict[str, object]:
+        base: dict[str, object] = {
+            "speed_mps": 3.0, "min_distance_m": 3.1, "max_offset_m": 0.25, "outcome": "done",
+            "obstacles": [{"detected": True}], "latencies_s": [0.02, 0.03],
+            "offboard_latencies_s": [0.05, 0.07]}
+        base.update(kw)
+        return base
+
+    def test_latency_target_is_to_the_first_setpoint_offboard_beside(self) -> None:
+        from avoidd.bench.experiments import offboard_latency, targets
+        rows = [self.row(), self.row(latencies_s=[0.04])]
+        by_name = {t["name"]: t for t in targets(rows)}
+        lat = by_name["sense-to-first-avoidance-setpoint latency p99 (wall)"]
+        assert lat["value"] == pytest.approx(0.04)
+        assert lat["ok"]
+        assert by_name["largest trajectory offset at 3 m/s"]["ok"]
+        off = offboard_latency(rows)
+        assert off["n"] == 4
+        assert off["p99_s"] == pytest.approx(0.07)
+        slow = {t["name"]: t for t in targets([self.row(latencies_s=[0.02, 0.06])])}
+        assert not slow["sense-to-first-avoidance-setpoint latency p99 (wall)"]["ok"]
+        wide = {t["name"]: t for t in targets([self.row(max_offset_m=0.31)])}
+        assert not wide["largest trajectory offset at 3 m/s"]["ok"]
+        assert offboard_latency([self.row(offboard_latencies_s=[])]) == {}

@@ -97,6 +97,9 @@ def test_obstacles_found_by_the_sensors_and_avoided(clean: Assessment) -> None:
     latencies = o.metrics["perception"]["latencies"]
     assert latencies
     assert all(x["sense_to_setpoint_s"] is not None for x in latencies)
+    # The first setpoint goes out before offboard runs on it (the mode change's round trip).
+    assert all(0 <= x["sense_to_first_setpoint_s"] <= x["sense_to_setpoint_s"]
+               for x in latencies)
     # Row 0's detour was set off by what the sensors saw then; a later one may be set off by
     # the vehicle's motion towards an obstacle mapped earlier and out of view.
     assert latencies[0]["basis"] == "detection"

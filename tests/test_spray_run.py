@@ -21,7 +21,7 @@ from structlog.testing import capture_logs
 
 from avoidd.config import FieldConfig, GeoPoint, VehicleConfig, load_vehicle
 from avoidd.flight import Vehicle, build_mission
-from avoidd.flight.avoidance import REJOIN_ANGLE_DEG, planning_inflation_m
+from avoidd.flight.avoidance import REJOIN_ANGLE_DEG, Frames, planning_inflation_m
 from avoidd.flight.metrics import write_json_atomic
 from avoidd.flight.spray_run import (
     PUMP_OFF,
@@ -30,6 +30,7 @@ from avoidd.flight.spray_run import (
     RunError,
     RunState,
     SprayRun,
+    _RowAhead,
     load_progress,
     mission_waypoints,
     plan_spray_route,
@@ -151,6 +152,49 @@ class TestProgressAndMission:
         cap = cfg.avoidance.grid_extent_m[0] - 2 * (0.6 + cfg.avoidance.safety_margin_m + 0.5) - 0.5
         assert run.planning_horizon(6.0) == pytest.approx(cap)
         assert run.planning_horizon(0.0) == run.warning_distance(0.0)
+
+
+    @pytest.mark.asyncio
+    async def test_preparation_is_made_again_only_when_something_changed(self) -> None:
+        """One preparation per start and obstacle set: centimetres of jitter in the surface
+        estimate (tick to tick) plan nothing again — a plan that found no path would find
+        none again — but a start moved on by more than a grid cell (PREPARE_JITTER_M), or a
+        changed obstacle list, do."""
+        cfg = vehicle_cfg()
+        route = route_of(small_field(), cfg)
+        run = SprayRun(None, route, cfg)  # type: ignore[arg-type]  # no flight: the policy
+        run._frames = Frames(route.frame, route.frame)
+        run._obstacles = [Circle(*row_point(route, 0, 30.0), 0.3)]
+        starts: list[tuple[float, float]] = []
+
+        class Planner:
+            async def prepare(self, start: tuple[float, float], _row: int,
+                              _obstacles: object) -> None:
+                starts.append(start)  # "no path": nothing becomes ready
+
+        run._executor = Planner  # type: ignore[assignment,method-assign]
+        speed = 2.0
+        warning, horizon = run.warning_distance(speed), run.planning_horizon(speed)
+
+        async def tick(surface_beyond_horizon_m: float) -> None:
+            r = _RowAhead(0, 10.0, 0.0, speed, warning, horizon,
+                          [(0, horizon + surface_beyond_horizon_m)])
+            run._row_ahead = lambda _s: r  # type: ignore[method-assign]
+            run._prepare(None)  # type: ignore[arg-type]
+            for _ in range(3):  # the preparation task runs to its end
+                await asyncio.sleep(0)
+
+        await tick(1.0)
+        assert len(starts) == 1
+        for jitter in (0.01, -0.02, 0.03, 0.2, 0.0):
+            await tick(1.0 + jitter)
+        assert len(starts) == 1
+        await tick(1.5)  # the surface estimate 0.5 m further: the start is 0.5 m on
+        assert len(starts) == 2
+        assert math.dist(starts[1], starts[0]) == pytest.approx(0.5)
+        run._obstacles = [*run._obstacles, Circle(*row_point(route, 0, 34.0), 0.3)]
+        await tick(1.5)
+        assert len(starts) == 3
 
 
 # ---------------------------------------------------------------------------------------------

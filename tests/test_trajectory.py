@@ -183,3 +183,36 @@ class TestCrossTrackTrim:
         assert handed.command((1.0, 0.0)).position == pytest.approx((1.3, -0.6))
         with pytest.raises(ValueError, match="trim"):
             PathTracker(self.STRAIGHT, cruise_mps=2.0, accel_mps2=1.0, trim_gain_per_m=-1.0)
+
+    def test_cross_track_feedback_pulls_towards_the_path_and_damps(self) -> None:
+        """With the velocity given, the feed-forward gains −gain·e − damping·v_c across the
+        path (clamped), the along part untouched; without it, nothing changes."""
+        kw = {"cruise_mps": 2.0, "accel_mps2": 1.0, "start_speed_mps": 2.0,
+              "end_speed_mps": 2.0, "lead_m": 0.3, "cross_gain_per_s": 2.0,
+              "cross_damping": 1.0, "cross_limit_mps": 1.5}
+        t = PathTracker(self.STRAIGHT, **kw)
+        plain = t.command((0.2, 5.0))
+        assert plain.velocity == pytest.approx((0.0, 2.0))
+        # 0.2 m north, drifting north at 0.1 m/s: 2·0.2 + 1·0.1 = 0.5 m/s back south.
+        c = t.command((0.2, 5.0), (0.1, 2.0))
+        assert c.velocity == pytest.approx((-0.5, 2.0))
+        # Moving back towards the path at 0.4 m/s: the damping eases the pull.
+        assert t.command((0.2, 5.0), (-0.4, 2.0)).velocity[0] == pytest.approx(0.0)
+        # The other side, the other sign; far off, the clamp.
+        assert t.command((-0.2, 5.0), (0.0, 2.0)).velocity[0] == pytest.approx(0.4)
+        assert t.command((3.0, 5.0), (0.0, 2.0)).velocity[0] == pytest.approx(-1.5)
+        # The position setpoint is the same with or without the feedback.
+        assert c.position == plain.position
+
+    def test_overspeed_feedback_slows_only_a_vehicle_too_fast(self) -> None:
+        """A vehicle flying above the profile speed gets it less gain × the excess (never
+        below zero); one slower than the profile gets the profile, no more."""
+        t = PathTracker(self.STRAIGHT, cruise_mps=2.0, accel_mps2=1.0, start_speed_mps=2.0,
+                        end_speed_mps=2.0, lead_m=0.3, overspeed_gain=1.0)
+        assert t.command((0.0, 5.0), (0.0, 2.5)).velocity == pytest.approx((0.0, 1.5))
+        assert t.command((0.0, 5.0), (0.0, 1.0)).velocity == pytest.approx((0.0, 2.0))
+        assert t.command((0.0, 5.0), (0.0, 9.0)).velocity == pytest.approx((0.0, 0.0))
+        # Only the part along the path counts as speed.
+        assert t.command((0.0, 5.0), (2.0, 2.0)).velocity == pytest.approx((0.0, 2.0))
+        with pytest.raises(ValueError, match="overspeed_gain"):
+            PathTracker(self.STRAIGHT, cruise_mps=2.0, accel_mps2=1.0, overspeed_gain=-1.0)

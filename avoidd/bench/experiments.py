@@ -8,8 +8,10 @@ strip whose first row carries the obstacles where the vehicle has reached its sp
 (:func:`~avoidd.bench.flight.strip_for`). Per run: the minimum distance from the vehicle to
 each obstacle's surface (the simulator's truth), the largest offset of the flown track from
 the planned detour, each obstacle's range at confirmation and avoidd's position and width
-error, the sense-to-setpoint latency of each detour. Printed beside Table 6 with the
-targets (PASS/MISS).
+error, the latency of each detour: wall time from the detection that made the run act to
+the first avoidance setpoint handed to MAVSDK (the issue's measure; the target), and to
+offboard running on it (PX4's acknowledgement of the mode change included; printed beside).
+Printed beside Table 6 with the targets (PASS/MISS).
 
 Where the simulator makes a number easier than real flight would: no wind, no GNSS
 multipath (the estimator error is modelled, not PX4's EKF), obstacles are ideal cylinders the
@@ -116,6 +118,7 @@ def fly_one(spec: Spec, vehicle_file: Path, vehicle: VehicleConfig, workdir: Pat
         "min_distance_m": a.min_distance_m,
         "max_offset_m": a.max_detour_offset_m,
         "latencies_s": a.latencies_s,
+        "offboard_latencies_s": a.offboard_latencies_s,
         "obstacles": [{
             "name": r.name, "width_m": r.width_m, "min_distance_m": r.min_distance_m,
             "detected": r.track is not None,
@@ -198,9 +201,19 @@ def targets(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         {"name": "largest trajectory offset at 3 m/s", "value": max(at3, default=math.nan),
          "unit": "m", "limit": OFFSET_TARGET_M,
          "ok": bool(at3) and max(at3) <= OFFSET_TARGET_M},
-        {"name": "sense-to-setpoint latency p99 (wall)", "value": p99, "unit": "s",
-         "limit": LATENCY_P99_TARGET_S, "ok": bool(lat) and p99 <= LATENCY_P99_TARGET_S},
+        {"name": "sense-to-first-avoidance-setpoint latency p99 (wall)", "value": p99,
+         "unit": "s", "limit": LATENCY_P99_TARGET_S,
+         "ok": bool(lat) and p99 <= LATENCY_P99_TARGET_S},
     ]
+
+
+def offboard_latency(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
+    """Sense to offboard *running* (PX4 acknowledged the mode change), for the report
+    beside the target: median, p99 and count."""
+    lat = [x for r in rows for x in r.get("offboard_latencies_s", [])]
+    if not lat:
+        return {}
+    return {"median_s": statistics.median(lat), "p99_s": _p99(lat), "n": float(len(lat))}
 
 
 def _f(x: object, digits: int = 2) -> str:
@@ -234,6 +247,11 @@ def format_report(doc: dict[str, Any]) -> str:
     for t in doc["targets"]:
         lines.append(f"  {'PASS' if t['ok'] else 'MISS'}  {t['name']}: {_f(t['value'], 3)} "
                      f"{t['unit']} (limit {t['limit']})")
+    off = offboard_latency(doc["runs"])
+    if off:
+        lines.append(f"  info  sense to offboard running (PX4's mode-change ack included): "
+                     f"median {_f(off['median_s'], 3)} s, p99 {_f(off['p99_s'], 3)} s "
+                     f"({off['n']:.0f} manoeuvres from motion)")
     lines.append("Easier than real flight here: no wind, modelled estimator error, ideal "
                  "cylinders without occlusion, a clean rendered camera (module docstring).")
     return "\n".join(lines)

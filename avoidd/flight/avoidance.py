@@ -111,9 +111,22 @@ RESPONSE_S = 1.0
 #: inflation already keeps for tracking, never into the safety radius.
 TRIM_GAIN_PER_M = 0.15
 TRIM_LIMIT_M = 0.5
+#: The tracker's cross-track and over-speed feedback (trajectory.PathTracker): gain per
+#: second, damping, clamp (m/s) and over-speed gain. Our choice, tried on the pure simulator
+#: against the flight bench's recorded detours (see trajectory's docstring): a stiffer gain
+#: (3 /s) oscillated with 0.35 s of telemetry delay, which a loaded link can give.
+CROSS_GAIN_PER_S = 2.0
+CROSS_DAMPING = 1.0
+CROSS_LIMIT_MPS = 1.5
+OVERSPEED_GAIN = 1.0
 #: A prepared detour is flown only if its start is within this distance across the row
 #: of where the vehicle would plan from, m (it flies a straight line to the start).
 PREPARED_ACROSS_M = 0.5
+#: ... and only if the point the vehicle plans from is not past that start by more than this
+#: along the row, m: a trigger a monitor tick late, or a slower vehicle than at the
+#: preparation, lands a few decimetres on, which leaves it on the first leg's line (the
+#: tracker takes it up from its projection); further on, the first turn may be behind it.
+PREPARED_PAST_M = 0.5
 #: The path is extended this far along the row past the rejoin point (so the feed-forward at
 #: the handover points down the row), metres.
 REJOIN_RUNOUT_M = 5.0
@@ -218,8 +231,13 @@ class DetourRecord:
 
     @property
     def max_offset_m(self) -> float:
-        """Largest distance from a flown sample to the planned polyline (nan without both)."""
-        plans = [p for p in (*self.earlier_plans, self.planned_ne) if len(p) >= 2]
+        """Largest distance from a flown sample to the planned polyline (nan without both).
+
+        Each plan is taken with its first leg extended :data:`APPROACH_M` back: the first
+        samples of a detour from motion can lie behind its start on the line the vehicle came
+        along (the plan starts where the vehicle *will* be), and that is lag along the track,
+        not an offset from it."""
+        plans = [_approach(p) for p in (*self.earlier_plans, self.planned_ne) if len(p) >= 2]
         if not plans or not self.flown_ne:
             return math.nan
         return max(min(_distance_to_polyline(p, plan) for plan in plans)
@@ -245,6 +263,19 @@ class DetourRecord:
 
 def _num(x: float) -> float | None:
     return None if not math.isfinite(x) else round(x, 3)
+
+
+#: How far back along its first leg a plan is extended for the offset measure, metres.
+APPROACH_M = 3.0
+
+
+def _approach(plan: Sequence[NE]) -> list[NE]:
+    (n0, e0), (n1, e1) = plan[0], plan[1]
+    length = math.hypot(n1 - n0, e1 - e0)
+    if length == 0:
+        return list(plan)
+    k = APPROACH_M / length
+    return [(n0 - k * (n1 - n0), e0 - k * (e1 - e0)), *plan]
 
 
 def _distance_to_polyline(p: NE, line: Sequence[NE]) -> float:
@@ -281,7 +312,8 @@ class AvoidanceExecutor:
 
     def __init__(self, vehicle: Vehicle, route: Route, config: VehicleConfig, frames: Frames,
                  *, field_cfg: FieldConfig | None = None, pump_actuator: int = 1,
-                 pump_off: float = -1.0, before_setpoint: SetpointHook | None = None) -> None:
+                 pump_off: float = -1.0, before_setpoint: SetpointHook | None = None,
+                 on_first_setpoint: Callable[[], None] | None = None) -> None:
         self._v = vehicle
         self._route = route
         self._cfg = config
@@ -292,6 +324,7 @@ class AvoidanceExecutor:
         self._pump_actuator = pump_actuator
         self._pump_off = pump_off
         self._before_setpoint = before_setpoint
+        self._on_first_setpoint = on_first_setpoint
         #: The safety radius: half the wheelbase plus the safety margin (§2.4).
         self.safety_radius_m = inflation_m(config.airframe.wheelbase_m,
                                            config.avoidance.safety_margin_m)
@@ -439,16 +472,17 @@ class AvoidanceExecutor:
         """``prepared`` if it can be flown from here, else None (logged: plan now).
 
         Good when the point the vehicle plans from (``ahead``, its position ``lead_s`` on) is
-        not past the prepared start along the row and within :data:`PREPARED_ACROSS_M` of it
-        across, and the path from the vehicle through the prepared one clears every obstacle
-        known *now* — a wider or moved estimate, a newly confirmed obstacle — by the planning
-        inflation less one grid cell (the planner's own discretisation), with the room past
-        the rejoin point a fresh plan would need."""
+        not past the prepared start along the row by more than :data:`PREPARED_PAST_M`, is
+        within :data:`PREPARED_ACROSS_M` of it across, and the path from the vehicle
+        through the prepared one clears every obstacle known *now* — a wider or moved
+        estimate, a newly confirmed obstacle — by the planning inflation less one grid cell
+        (the planner's own discretisation), with the room past the rejoin point a fresh plan
+        would need."""
         row = fly.row
         first = prepared.waypoints_ne[0]
         (s_ahead, t_ahead), (s_first, t_first) = row.along_across(*ahead), row.along_across(*first)
         why = None
-        if s_ahead > s_first:
+        if s_ahead > s_first + PREPARED_PAST_M:
             why = f"the vehicle is {s_ahead - s_first:.2f} m past its start"
         elif abs(t_ahead - t_first) > PREPARED_ACROSS_M:
             why = f"its start is {abs(t_ahead - t_first):.2f} m across from the vehicle"
@@ -516,7 +550,9 @@ class AvoidanceExecutor:
                               lead_m=CARROT_LEAD_M, corner_overshoot_m=CORNER_OVERSHOOT_M,
                               response_s=RESPONSE_S, anticipate_s=RESPONSE_S,
                               trim_gain_per_m=TRIM_GAIN_PER_M, trim_limit_m=TRIM_LIMIT_M,
-                              trim_ne=trim_ne)
+                              trim_ne=trim_ne, cross_gain_per_s=CROSS_GAIN_PER_S,
+                              cross_damping=CROSS_DAMPING, cross_limit_mps=CROSS_LIMIT_MPS,
+                              overspeed_gain=OVERSPEED_GAIN)
         return _Path(detour.waypoints_ne, tracker, rejoin_s, detour.rejoin_along_m)
 
     async def _fly(self, detour: Detour, record: DetourRecord, fly: _FlyArgs, *,
@@ -526,12 +562,14 @@ class AvoidanceExecutor:
         assert s.position_ned is not None
         down = s.position_ned.down_m
         path = self._path(detour, fly.row, cruise_mps=fly.cruise_mps, start_speed=start_speed)
-        first = path.tracker.command((s.position_ned.north_m, s.position_ned.east_m))
+        first = path.tracker.command((s.position_ned.north_m, s.position_ned.east_m),
+                                     None if s.velocity_ned is None else _velocity_ne(s))
         yaw0 = (_heading_deg(first.velocity) if start_speed > STOPPED_MPS
                 else _path_yaw(path.tracker.points))
         async with self._v.offboard(PositionNed(*first.position, down), yaw_deg=yaw0,
                                     watchdog_s=av.setpoint_timeout_s,
-                                    velocity=VelocityNed(*first.velocity, 0.0)) as session:
+                                    velocity=VelocityNed(*first.velocity, 0.0),
+                                    on_first_sent=self._on_first_setpoint) as session:
             log.info("avoid.offboard_started", start=record.start,
                      path_m=round(path.rejoin_s, 2), speed_mps=round(start_speed, 2),
                      watchdog_s=av.setpoint_timeout_s)
@@ -646,7 +684,8 @@ class AvoidanceExecutor:
                         pending = asyncio.create_task(asyncio.to_thread(
                             self._plan, prefix[-1], fly.row, list(seen), escape=False),
                             name="avoid:replan")
-                cmd = path.tracker.command(here)
+                cmd = path.tracker.command(
+                    here, None if s.velocity_ned is None else (vn, ve))
                 if ne is not None:
                     record.flown_ne.append(_r(ne))
                 # At the rejoin point with a replan still running, fly on along the runout.

@@ -77,7 +77,8 @@ Choices
   After a deferral (no path from motion yet) the preparation is for a retry
   :data:`PREPARE_DEFER_M` closer, and the retries before it are dropped (each would plan anew
   at the trigger; inside the braking point the vehicle brakes, preparation or not). At the
-  trigger the executor flies it only if the vehicle has not passed its start, is
+  trigger the executor flies it only if the vehicle has not passed its start (by more than
+  :data:`~avoidd.flight.avoidance.PREPARED_PAST_M`), is
   within :data:`~avoidd.flight.avoidance.PREPARED_ACROSS_M` of it across the row, and the
   path still clears every obstacle known *now* (:meth:`~avoidd.flight.avoidance.
   AvoidanceExecutor._check_prepared`); otherwise it plans then, as without preparation. The
@@ -180,6 +181,10 @@ PREPARE_SLACK_S = 0.3
 PREPARE_MOVED_M = 2.0
 #: After a deferred plan the preparation is for the retry this much closer, m.
 PREPARE_DEFER_M = 3.0
+#: A start computed this little further on than the last preparation's is the same start
+#: (the along-row estimate jitters by centimetres from tick to tick; without this each
+#: tick planned again, in vain when the last plan had found no path), m: a grid cell.
+PREPARE_JITTER_M = 0.25
 #: The mission monitor's period, wall-clock seconds (50 Hz, the telemetry cap).
 MONITOR_PERIOD_S = 0.02
 #: The vehicle must stand this close to the route's take-off point to start, metres.
@@ -357,7 +362,8 @@ class SprayRun:
                  time_scale: float = 1.0, before_setpoint: SetpointHook | None = None,
                  avoid_from_motion: bool = True,
                  on_avoid_start: Callable[[tuple[int, ...], str], None] | None = None,
-                 heartbeat: Callable[[], None] | None = None) -> None:
+                 heartbeat: Callable[[], None] | None = None,
+                 on_first_setpoint: Callable[[], None] | None = None) -> None:
         if not time_scale > 0:
             msg = f"time_scale must be > 0, got {time_scale!r}"
             raise ValueError(msg)
@@ -374,6 +380,7 @@ class SprayRun:
         self._beat = heartbeat if heartbeat is not None else _no_beat
         self._from_motion = avoid_from_motion
         self._on_avoid_start = on_avoid_start
+        self._on_first_setpoint = on_first_setpoint
         self._trigger: dict[str, float] = {}
         self._trigger_t: float | None = None
         self._retry_ahead_m = math.inf
@@ -1048,7 +1055,7 @@ class SprayRun:
         # from, by no more than PREPARE_MOVED_M (a start further on only lengthens the
         # straight run into the detour; _check_prepared judges it at the trigger).
         if (p is not None and p.row_index == r.row_index and p.obstacles == obstacles
-                and p.s_start - PREPARE_MOVED_M <= s_start <= p.s_start):
+                and p.s_start - PREPARE_MOVED_M <= s_start <= p.s_start + PREPARE_JITTER_M):
             return
         row = self._route.rows[r.row_index]
         dn, de = row.direction
@@ -1090,7 +1097,8 @@ class SprayRun:
         assert self._frames is not None
         return AvoidanceExecutor(self._v, self._route, self._cfg, self._frames,
                                  field_cfg=self._field, pump_actuator=PUMP_ACTUATOR,
-                                 pump_off=PUMP_OFF, before_setpoint=self._before_setpoint)
+                                 pump_off=PUMP_OFF, before_setpoint=self._before_setpoint,
+                                 on_first_setpoint=self._on_first_setpoint)
 
     async def _avoid(self, row_index: int, hits: list[int], late: bool) -> str | None:
         """One manoeuvre; None when the mission resumed, else why the run ended (held)."""

@@ -594,23 +594,26 @@ class Vehicle:
         await self._call("offboard.stop", self._offboard.stop)
 
     def offboard(self, first: PositionNed, *, yaw_deg: float | None = None,
-                 watchdog_s: float | None = None,
-                 velocity: VelocityNed | None = None) -> OffboardSession:
+                 watchdog_s: float | None = None, velocity: VelocityNed | None = None,
+                 on_first_sent: Callable[[], None] | None = None) -> OffboardSession:
         """An offboard session: ``async with v.offboard(first) as ob: await ob.set(p)``.
 
         Entering sends ``first`` (with ``velocity`` feed-forward if given: entering offboard
         from motion without a jolt) and starts offboard; leaving stops offboard (Hold) unless
         another mode was commanded meanwhile. With ``watchdog_s``, offboard is stopped when
         :meth:`OffboardSession.set` has not been called for that long (wall-clock seconds).
+        ``on_first_sent`` is called once ``first`` has been handed to MAVSDK, before the mode
+        change is commanded (the latency metrics' "first avoidance setpoint").
         """
-        return OffboardSession(self, first, yaw_deg, watchdog_s, velocity)
+        return OffboardSession(self, first, yaw_deg, watchdog_s, velocity, on_first_sent)
 
 
 class OffboardSession:
     """See :meth:`Vehicle.offboard`."""
 
     def __init__(self, vehicle: Vehicle, first: PositionNed, yaw_deg: float | None,
-                 watchdog_s: float | None, velocity: VelocityNed | None = None) -> None:
+                 watchdog_s: float | None, velocity: VelocityNed | None = None,
+                 on_first_sent: Callable[[], None] | None = None) -> None:
         if watchdog_s is not None and not watchdog_s > 0:
             msg = f"watchdog_s must be > 0, got {watchdog_s!r}"
             raise ValueError(msg)
@@ -618,6 +621,7 @@ class OffboardSession:
         self._first = first
         self._yaw = yaw_deg
         self._velocity = velocity
+        self._on_first_sent = on_first_sent
         self._watchdog_s = watchdog_s
         self._last_set = 0.0
         self._watchdog: asyncio.Task[None] | None = None
@@ -629,6 +633,8 @@ class OffboardSession:
             await self._v.set_position_ned(self._first, self._yaw)
         else:
             await self._v.set_position_velocity_ned(self._first, self._velocity, self._yaw)
+        if self._on_first_sent is not None:
+            self._on_first_sent()
         await self._v.start_offboard()
         self._last_set = time.monotonic()
         if self._watchdog_s is not None:

@@ -51,6 +51,22 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   replanned path (``trim_ne``). Our choice: 0.15 /m (at 3 m/s an integral gain of 0.45 /s
   against PX4's MPC_XY_P 0.95 /s, damping 0.7; at 1 m/s overdamped); the flight layer limits
   it to its tracking allowance (0.5 m, :data:`avoidd.flight.avoidance.TRIM_LIMIT_M`).
+* **Cross-track and over-speed feedback** (with the vehicle's velocity given to
+  :meth:`PathTracker.command`). PX4's position loop alone is a stiffness of MPC_XY_P
+  (0.95 /s) on a vehicle whose velocity loop holds the airframe's drag with its integrator:
+  after a corner the integrator still pushes along the old leg and unwinds at
+  MPC_XY_VEL_I_ACC × error, so the vehicle ran 0.6–0.75 m wide of 20° corners at 3 m/s and
+  flew 1.3–1.6 m/s where the profile said 0.75 (SIH's drag of 1 /s against an integrator
+  of 0.4). Two corrections of the velocity feed-forward close that loop from here:
+  ``−cross_gain_per_s · e − cross_damping · v_c`` across the path (``e`` the signed
+  cross-track error of the given position from its projection, ``v_c`` the vehicle's
+  velocity across the path), clamped to ``cross_limit_mps``; and along it the profile speed
+  less ``overspeed_gain`` × what the vehicle flies above it (never below zero, never more
+  than the profile: speeding up is left to PX4). Our choice, from the pure simulator
+  flying the 16 recorded 3 m/s detours of the flight bench × 3 seeds: 2 /s, 1.0, 1.5 m/s
+  and 1.0 took the largest offset from 0.75 m to 0.33 m (on a straight line: from 0.47 to
+  0.34 m, the floor its turbulence leaves); 3 /s went unstable with 0.35 s of telemetry
+  delay, 2 /s degraded to 0.44 m there.
 * **Done** when the projection is within :attr:`done_m` of the end.
 
 All positions are (north, east) metres in one frame, the caller's.
@@ -93,7 +109,9 @@ class PathTracker:
                  min_corner_fraction: float = 0.25, corner_overshoot_m: float | None = None,
                  response_s: float = 0.6, anticipate_s: float = 0.0,
                  trim_gain_per_m: float = 0.0, trim_limit_m: float = 1.0,
-                 trim_ne: NE = (0.0, 0.0)) -> None:
+                 trim_ne: NE = (0.0, 0.0), cross_gain_per_s: float = 0.0,
+                 cross_damping: float = 0.0, cross_limit_mps: float = 1.5,
+                 overspeed_gain: float = 0.0) -> None:
         pts = [points[0]]
         for p in points[1:]:
             if math.dist(p, pts[-1]) > 1e-6:
@@ -107,6 +125,10 @@ class PathTracker:
         if not (trim_gain_per_m >= 0 and trim_limit_m >= 0):
             msg = "trim_gain_per_m and trim_limit_m must be >= 0"
             raise ValueError(msg)
+        if not (cross_gain_per_s >= 0 and cross_damping >= 0 and cross_limit_mps >= 0
+                and overspeed_gain >= 0):
+            msg = "cross_gain_per_s, cross_damping, cross_limit_mps, overspeed_gain must be >= 0"
+            raise ValueError(msg)
         self.points = tuple(pts)
         self.cruise_mps = cruise_mps
         self.accel_mps2 = accel_mps2
@@ -116,6 +138,10 @@ class PathTracker:
         self.trim_gain_per_m = trim_gain_per_m
         self.trim_limit_m = trim_limit_m
         self._trim = _clamp(trim_ne, trim_limit_m)
+        self.cross_gain_per_s = cross_gain_per_s
+        self.cross_damping = cross_damping
+        self.cross_limit_mps = cross_limit_mps
+        self.overspeed_gain = overspeed_gain
         self._cum = [0.0]
         for a, b in pairwise(pts):
             self._cum.append(self._cum[-1] + math.dist(a, b))
@@ -189,8 +215,9 @@ class PathTracker:
                 best_s, best_d = s, d
         return best_s, best_d
 
-    def command(self, position: NE) -> Command:
-        """The setpoint for a vehicle at ``position``; progress only moves forward."""
+    def command(self, position: NE, velocity: NE | None = None) -> Command:
+        """The setpoint for a vehicle at ``position``; progress only moves forward. With the
+        vehicle's ``velocity`` the feedback of the module docstring is added."""
         s, cross = self.project(position)
         advanced = max(0.0, s - self._progress)
         self._progress = max(self._progress, s)
@@ -216,8 +243,25 @@ class PathTracker:
             for s_k, v_k in zip(self._cum[1:], self._corner_speed[1:], strict=True):
                 if s <= s_k < target_s:
                     speed = min(speed, v_k)
+        vel = (tangent[0] * speed, tangent[1] * speed)
+        if velocity is not None:
+            vel = self._feedback(position, velocity, s, tangent, speed)
         done = self.length_m - s <= self.done_m
-        return Command(target, (tangent[0] * speed, tangent[1] * speed), s, cross, done)
+        return Command(target, vel, s, cross, done)
+
+    def _feedback(self, position: NE, velocity: NE, s: float, tangent: NE,
+                  speed: float) -> NE:
+        """The velocity feed-forward with the cross-track and over-speed corrections
+        (module docstring): ``tangent`` and ``speed`` at the carrot, ``s`` the progress."""
+        over = max(0.0, velocity[0] * tangent[0] + velocity[1] * tangent[1] - speed)
+        speed = max(0.0, speed - self.overspeed_gain * over)
+        at, here = self.point_at(s)
+        normal = (-here[1], here[0])
+        error = (position[0] - at[0]) * normal[0] + (position[1] - at[1]) * normal[1]
+        across = velocity[0] * normal[0] + velocity[1] * normal[1]
+        push = -self.cross_gain_per_s * error - self.cross_damping * across
+        push = max(-self.cross_limit_mps, min(self.cross_limit_mps, push))
+        return (tangent[0] * speed + push * normal[0], tangent[1] * speed + push * normal[1])
 
     def _segment(self, s: float) -> int:
         for i in range(len(self.points) - 1):
