@@ -30,6 +30,7 @@ bench: $(STAMP)
 # two cores), not part of `make test`. Which files and tests: [tool.mutmut] in pyproject.toml;
 # which functions: here (projection: the functions the fusion uses, not the bring-up helpers).
 MUTATE_SCOPE := 'avoidd.planning.astar.*' 'avoidd.planning.detour.*' \
+	'avoidd.planning.trajectory.*' \
 	'avoidd.planning.raster.x_inflation_m__*' 'avoidd.planning.raster.x_rasterise__*' \
 	'avoidd.planning.raster.x__mark_capsule__*' 'avoidd.planning.raster.x__window__*' \
 	'avoidd.planning.raster.x__axis_centres__*' \

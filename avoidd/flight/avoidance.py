@@ -102,8 +102,10 @@ DETOUR_ACCEL_FRACTION = 0.75
 #: of a turning point, metres (our choice: within the tracking allowance), for a vehicle that
 #: answers a new direction RESPONSE_S late: 1 s, because with 0.6 s (the fitted simulator's
 #: response) the real PX4 SITL cut a slalom crossing at 3 m/s to 2.40 m of a tree planned at
-#: 3.25 m, inside the 2.5 m safety radius; with 1 s it stays outside.
-CORNER_OVERSHOOT_M = 0.25
+#: 3.25 m, inside the 2.5 m safety radius; with 1 s it stays outside. 0.2 m, not the 0.25 of
+#: the first fit: with the cross-track feedback below, the corners were what was left of the
+#: offset at 3 m/s (0.33 m at most on the pure simulator's recorded detours; 0.31 with 0.2).
+CORNER_OVERSHOOT_M = 0.2
 RESPONSE_S = 1.0
 #: The tracker's cross-track trim (trajectory.PathTracker): gain per metre flown and limit, m.
 #: The limit is the tracking allowance (defined below): a trim learnt against an offset that
