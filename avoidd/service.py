@@ -56,9 +56,11 @@ or all of it in one call, :func:`fly_field`.
   receipt of its camera frame, within 17 ms of the paired radar frame; a radar-only detection's
   radar frame), or from the run's decision when none was in view then (``basis``,
   :meth:`Perception.on_avoid_start`): ``sense_to_command_s`` until the detour is planned and its
-  first command goes out, ``sense_to_setpoint_s`` until offboard runs on the first setpoint
-  (from motion; for a stop-first manoeuvre the stop command is the avoidance command and there
-  is no setpoint yet, None); the sensor events; the loop's and the tracker's counters.
+  first command goes out, ``sense_to_first_setpoint_s`` until its first setpoint is handed to
+  MAVSDK (the issue's "first avoidance setpoint"), ``sense_to_setpoint_s`` until offboard runs
+  on it, PX4's acknowledgement of the mode change included (both from motion only; for a
+  stop-first manoeuvre the stop command is the avoidance command and there is no setpoint
+  yet); the sensor events; the loop's and the tracker's counters.
 """
 
 from __future__ import annotations

@@ -151,15 +151,17 @@ def summary(a: Assessment, *, title: str) -> str:
     latencies = m.get("perception", {}).get("latencies", [])
     for i, d in enumerate(m.get("detours", [])):
         lat = latencies[i] if i < len(latencies) else {}
-        setpoint = lat.get("sense_to_setpoint_s")
+        first = lat.get("sense_to_first_setpoint_s")
+        running = lat.get("sense_to_setpoint_s")
         command = lat.get("sense_to_command_s")
+        sense = (f"sense to first setpoint {_f(first, ' s', 3)} (offboard running "
+                 f"{_f(running, ' s', 3)})" if first is not None
+                 else f"sense to command {_f(command, ' s', 3)}")
         lines.append(f"detour {i + 1} on row {d['row']}: {d['outcome']} from "
                      f"{'motion' if d['start'] == 'motion' else 'a stop'}, planned "
                      f"{d['planned_length_m']:.1f} m (clearance "
                      f"{_f(d['planned_min_clearance_m'])}), flown {d['flown_length_m']:.1f} m, "
-                     f"max offset {_f(d['max_offset_m'])}; sense to "
-                     f"{'setpoint' if setpoint is not None else 'command'} "
-                     f"{_f(setpoint if setpoint is not None else command, ' s', 3)}")
+                     f"max offset {_f(d['max_offset_m'])}; {sense}")
     for h in m.get("blind_holds", []):
         lines.append(f"blind hold: {h['reason']} at {h['t_s'] * k:.1f} s for "
                      f"{_f(h.get('blind_s'), ' s', 1)}: {h['outcome']}")

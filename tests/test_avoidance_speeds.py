@@ -1,9 +1,10 @@
 """Avoidance at the paper's flight speeds, against the fitted simulator and a real PX4 SITL.
 
 Scenario C of §2.6 (a 0.3 m pole and a 1.5 m tree 9 m apart on a row) on a 60 m strip laid at
-the vehicle's home, flown at FPC 1–3 (1, 2, 3 m/s) by :func:`avoidd.bench.flight.fly_strip`
-through the real MAVSDK. Against the simulator (default suite) the simulator's truth must keep
-the safety radius; the ``px4``-marked copies run the same scenarios against a real PX4 SITL
+the vehicle's home, flown at FPC 1 and 3 (1, 3 m/s; FPC 2 is the closed-loop test's) by
+:func:`avoidd.bench.flight.fly_strip` through the real MAVSDK. Against the simulator (default
+suite) the simulator's truth must keep the safety radius; the ``px4``-marked copies run FPC 1–3
+against a real PX4 SITL
 (``AVOIDD_PX4_URL``, speed factor ``AVOIDD_PX4_SPEED``, default 1) where the distance is
 avoidd's own from PX4's telemetry. Also: a pole seen late, so that PX4 stops 1.5 m from its
 surface — inside the planning inflation — and the run still completes by the way out.
@@ -64,10 +65,12 @@ def px4_url() -> tuple[str, float]:
 @pytest.mark.flight
 @pytest.mark.asyncio
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize("speed", [1.0, 2.0, 3.0])
+@pytest.mark.parametrize("speed", [1.0, 3.0])
 async def test_scenario_c_from_motion(speed: float) -> None:
-    """FPC 1–3: the detour starts from motion, both obstacles keep the safety radius by the
-    simulator's truth, the run completes."""
+    """FPC 1 and 3: the detour starts from motion, both obstacles keep the safety radius by
+    the simulator's truth, the run completes. (FPC 2 is the closed-loop test's flight,
+    tests/test_closed_loop.py, with the obstacles found by the sensors; and the px4 copies
+    below fly all three.)"""
     cfg = vehicle()
     with sim_for(speed) as sim:
         res = await fly_strip(sim.url, cfg, speed_mps=speed, time_scale=SPEED_FACTOR,
