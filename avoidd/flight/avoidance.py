@@ -167,6 +167,22 @@ REJOIN_ANGLE_DEG = 20.0
 SetpointHook = Callable[[int, PositionNed], Awaitable[None]]
 
 
+def detour_tracker(points: Sequence[NE], *, cruise_mps: float, start_speed_mps: float,
+                   max_accel_mps2: float, trim_ne: NE = (0.0, 0.0)) -> PathTracker:
+    """The tracker a detour is flown with (``points`` in PX4's frame, the runout included):
+    this module's profile, trim and feedback constants; ending at cruise speed, where the
+    mission takes over."""
+    return PathTracker(points, cruise_mps=cruise_mps,
+                       accel_mps2=DETOUR_ACCEL_FRACTION * max_accel_mps2,
+                       start_speed_mps=start_speed_mps, end_speed_mps=cruise_mps,
+                       lead_m=CARROT_LEAD_M, corner_overshoot_m=CORNER_OVERSHOOT_M,
+                       response_s=RESPONSE_S, anticipate_s=RESPONSE_S,
+                       trim_gain_per_m=TRIM_GAIN_PER_M, trim_limit_m=TRIM_LIMIT_M,
+                       trim_ne=trim_ne, cross_gain_per_s=CROSS_GAIN_PER_S,
+                       cross_damping=CROSS_DAMPING, cross_limit_mps=CROSS_LIMIT_MPS,
+                       overspeed_gain=OVERSPEED_GAIN)
+
+
 def planning_inflation_m(config: VehicleConfig) -> float:
     """Obstacle inflation for the detour grid: safety radius + :data:`TRACKING_ALLOWANCE_M`."""
     return inflation_m(config.airframe.wheelbase_m,
@@ -546,15 +562,9 @@ class AvoidanceExecutor:
         pts = [self._frames.route_to_px4(*p) for p in detour.waypoints_ne]
         rejoin_s = sum(math.dist(a, b) for a, b in pairwise(pts))
         pts = extend(pts, row.direction, REJOIN_RUNOUT_M)
-        tracker = PathTracker(pts, cruise_mps=cruise_mps,
-                              accel_mps2=DETOUR_ACCEL_FRACTION * self._cfg.airframe.max_accel_mps2,
-                              start_speed_mps=start_speed, end_speed_mps=cruise_mps,
-                              lead_m=CARROT_LEAD_M, corner_overshoot_m=CORNER_OVERSHOOT_M,
-                              response_s=RESPONSE_S, anticipate_s=RESPONSE_S,
-                              trim_gain_per_m=TRIM_GAIN_PER_M, trim_limit_m=TRIM_LIMIT_M,
-                              trim_ne=trim_ne, cross_gain_per_s=CROSS_GAIN_PER_S,
-                              cross_damping=CROSS_DAMPING, cross_limit_mps=CROSS_LIMIT_MPS,
-                              overspeed_gain=OVERSPEED_GAIN)
+        tracker = detour_tracker(pts, cruise_mps=cruise_mps, start_speed_mps=start_speed,
+                                 max_accel_mps2=self._cfg.airframe.max_accel_mps2,
+                                 trim_ne=trim_ne)
         return _Path(detour.waypoints_ne, tracker, rejoin_s, detour.rejoin_along_m)
 
     async def _fly(self, detour: Detour, record: DetourRecord, fly: _FlyArgs, *,
