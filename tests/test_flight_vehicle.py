@@ -14,6 +14,7 @@ import math
 import os
 import threading
 from collections.abc import Iterator
+from types import SimpleNamespace
 
 import pytest
 from mavsdk.plugins.action import ActionResult
@@ -115,6 +116,27 @@ class TestBuildMission:
             build_mission([_at(0, 0, 3)], actuator_index=5)  # "1..4" in the message
         with pytest.raises(ValueError, match="at least one"):
             build_mission([])
+
+    def test_an_estimate_that_is_no_number_is_not_taken(self) -> None:
+        """PX4 reports NaN for an invalid estimate: neither a NaN position/velocity nor a NaN
+        attitude replaces the last good one (the detour tracker would turn it into a
+        setpoint); a good one is taken."""
+        v = Vehicle("udpin://0.0.0.0:1")  # not connected: the telemetry handlers alone
+        ned = SimpleNamespace(position=SimpleNamespace(north_m=1.0, east_m=2.0, down_m=-3.0),
+                              velocity=SimpleNamespace(north_m_s=0.5, east_m_s=0.0,
+                                                       down_m_s=0.0))
+        v._apply_ned(ned)
+        good = v.state
+        assert good.position_ned is not None
+        assert good.position_ned.east_m == 2.0
+        ned.position.east_m = NAN
+        v._apply_ned(ned)
+        ned.position.east_m, ned.velocity.north_m_s = 2.5, math.inf
+        v._apply_ned(ned)
+        assert v.state.position_ned == good.position_ned
+        assert v.state.position_ned_t_s == good.position_ned_t_s
+        v._apply_attitude(SimpleNamespace(roll_deg=NAN, pitch_deg=1.0, yaw_deg=0.0))
+        assert v.state.attitude == good.attitude
 
     def test_flight_error_names_operation_and_result(self) -> None:
         err = FlightError("arm", ActionResult.COMMAND_DENIED, "not ready")

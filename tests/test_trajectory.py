@@ -451,6 +451,41 @@ class TestOffAxisTrimAndFeedback:
         fast = t.command(_on_diag(4.0), (2.5 * 0.6, 2.5 * 0.8))
         assert fast.velocity == pytest.approx((1.5 * 0.6, 1.5 * 0.8))
 
+    def test_a_vehicle_wide_of_a_corner_is_pulled_towards_the_leg_after_it(self) -> None:
+        """Past L_PATH's corner and outside it, the vehicle projects onto the vertex itself:
+        the feedback measures it against the leg it must fly next (north), 0.4 m east of it
+        and still going east at 1 m/s → −2·0.4 − 1·1 → −1.5 m/s (the clamp) westwards, as a
+        few centimetres further on along that leg; measured against the leg before (east),
+        the same vehicle got no pull back at all."""
+        kw = {"cruise_mps": 3.0, "accel_mps2": 1.0, "start_speed_mps": 3.0, "lead_m": 0.3,
+              "cross_gain_per_s": 2.0, "cross_damping": 1.0, "cross_limit_mps": 1.5}
+        at_vertex = PathTracker(L_PATH, **kw)
+        at_vertex.command((0.0, 9.0))
+        c = at_vertex.command((-0.3, 10.4), (0.0, 1.0))
+        assert c.progress_m == pytest.approx(10.0)
+        assert c.velocity[1] == pytest.approx(-1.5)
+        beyond = PathTracker(L_PATH, **kw)
+        beyond.command((0.0, 9.0))
+        assert beyond.command((0.05, 10.6), (0.0, 1.0)).velocity[1] == pytest.approx(-1.5)
+        # Just short of the corner and 0.2 m south of the first leg: measured against it.
+        before = PathTracker(L_PATH, **kw)
+        before.command((0.0, 9.0))
+        assert before.command((-0.2, 9.5), (0.0, 1.0)).velocity[0] == pytest.approx(0.4)
+
+    def test_a_position_that_is_no_number_earns_no_correction(self) -> None:
+        """A NaN position (an estimator fault) must not turn into the full sideways push of
+        the clamp: the feed-forward is the plain profile's."""
+        t = PathTracker(_straight(), cruise_mps=2.0, accel_mps2=1.0, start_speed_mps=2.0,
+                        end_speed_mps=2.0, cross_gain_per_s=2.0, cross_damping=1.0)
+        t.command((0.0, 5.0))
+        c = t.command((math.nan, math.nan), (0.0, 2.0))
+        assert c.velocity == pytest.approx((0.0, 2.0))
+        assert t.command((0.0, 6.0), (math.nan, 2.0)).velocity == pytest.approx((0.0, 2.0))
+
+
+def _straight() -> list[tuple[float, float]]:
+    return [(0.0, 0.0), (0.0, 40.0)]  # east 40 m
+
 
 def _length(points: list[tuple[float, float]]) -> float:
     return sum(math.dist(a, b) for a, b in pairwise(points))

@@ -395,6 +395,9 @@ class Vehicle:
 
     def _apply_ned(self, pv: Any) -> None:
         p, v = pv.position, pv.velocity
+        if not all(math.isfinite(x) for x in (p.north_m, p.east_m, p.down_m,
+                                               v.north_m_s, v.east_m_s, v.down_m_s)):
+            return  # an invalid estimate is none: the last one ages (position_ned_t_s)
         self._update(position_ned=PositionNed(p.north_m, p.east_m, p.down_m),
                      velocity_ned=VelocityNed(v.north_m_s, v.east_m_s, v.down_m_s),
                      position_ned_t_s=time.monotonic())

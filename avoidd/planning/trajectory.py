@@ -63,10 +63,10 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   velocity across the path), clamped to ``cross_limit_mps``; and along it the profile speed
   less ``overspeed_gain`` × what the vehicle flies above it (never below zero, never more
   than the profile: speeding up is left to PX4). Our choice, from the pure simulator
-  flying the 16 recorded 3 m/s detours of the flight bench × 3 seeds: 2 /s, 1.0, 1.5 m/s
-  and 1.0 took the largest offset from 0.75 m to 0.33 m (on a straight line: from 0.47 to
-  0.34 m, the floor its turbulence leaves); 3 /s went unstable with 0.35 s of telemetry
-  delay, 2 /s degraded to 0.44 m there.
+  flying the 16 recorded 3 m/s detours of the flight bench × 3 seeds (``python -m
+  sitl.tracking_lab``): 2 /s, 1.0, 1.5 m/s and 1.0 took the largest offset from 0.75 m to
+  0.33 m (on a straight line: from 0.47 to 0.34 m, the floor its turbulence leaves); 3 /s
+  went unstable with 0.35 s of telemetry delay, 2 /s degraded to 0.44 m there.
 * **Done** when the projection is within :attr:`done_m` of the end.
 
 All positions are (north, east) metres in one frame, the caller's.
@@ -253,15 +253,31 @@ class PathTracker:
                   speed: float) -> NE:
         """The velocity feed-forward with the cross-track and over-speed corrections
         (module docstring): ``tangent`` and ``speed`` at the carrot, ``s`` the progress."""
+        plain = (tangent[0] * speed, tangent[1] * speed)
         over = max(0.0, velocity[0] * tangent[0] + velocity[1] * tangent[1] - speed)
         speed = max(0.0, speed - self.overspeed_gain * over)
-        at, here = self.point_at(s)
-        normal = (-here[1], here[0])
+        at, _ = self.point_at(s)
+        # Across the leg flown from here on: at a vertex (where a vehicle outside the corner
+        # projects) the leg after it, towards which the vehicle must come back; the leg
+        # before would measure its overshoot along that leg, as no error at all.
+        leg = self._leg_from(s)
+        (an, ae), (bn, be) = self.points[leg], self.points[leg + 1]
+        length = self._cum[leg + 1] - self._cum[leg]
+        normal = (-(be - ae) / length, (bn - an) / length)
         error = (position[0] - at[0]) * normal[0] + (position[1] - at[1]) * normal[1]
         across = velocity[0] * normal[0] + velocity[1] * normal[1]
         push = -self.cross_gain_per_s * error - self.cross_damping * across
+        if not (math.isfinite(push) and math.isfinite(speed)):
+            return plain  # a position or velocity that is no number earns no correction
         push = max(-self.cross_limit_mps, min(self.cross_limit_mps, push))
         return (tangent[0] * speed + push * normal[0], tangent[1] * speed + push * normal[1])
+
+    def _leg_from(self, s: float) -> int:
+        """The leg flown from arc length ``s`` on (at a vertex, the one after it)."""
+        for i in range(len(self.points) - 1):
+            if s < self._cum[i + 1]:
+                return i
+        return len(self.points) - 2
 
     def _segment(self, s: float) -> int:
         for i in range(len(self.points) - 1):
