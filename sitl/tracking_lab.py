@@ -141,7 +141,8 @@ def fly(path: Sequence[NE], seed: int, *, speed_mps: float, link: Link = Link(),
             next_setpoint += link.setpoint_period_s
             _, p, v = seen[0]
             here = (p[0] + v[0] * link.setpoint_period_s, p[1] + v[1] * link.setpoint_period_s)
-            cmd = tracker.command(here, (v[0], v[1]) if feedback else None)
+            cmd = tracker.command(here, (v[0], v[1]) if feedback else None,
+                                  link.setpoint_period_s)
             if started:
                 record.flown_ne.append((p[0], p[1]))
             if cmd.progress_m >= rejoin_s - REJOIN_TOLERANCE_M:

@@ -554,3 +554,45 @@ class TestPolylines:
     def test_extend(self) -> None:
         """One vertex more, ``length_m`` on along the direction; the path itself unchanged."""
         assert extend(BENT, (0.6, 0.8), 5.0) == [*BENT, (12.0, 24.0)]
+
+
+LAG_KW = {"cruise_mps": 1.0, "accel_mps2": 1.0, "start_speed_mps": 1.0, "end_speed_mps": 1.0,
+          "lead_m": 0.3, "lag_gain": 0.5, "lag_limit_m": 1.0}
+
+
+class TestLag:
+    """The lag integrator (module docstring, "Lag")."""
+
+
+    def test_a_vehicle_held_back_gets_its_carrot_moved_on(self) -> None:
+        """Held at 5 m (a bias PX4's pull does not beat): each 0.15 s command adds half of the
+        0.15 m it should have flown, up to the limit; the carrot goes with it."""
+        t = PathTracker(_straight(), **LAG_KW)
+        t.command((0.0, 5.0))
+        c = t.command((0.0, 5.0), None, 0.15)
+        assert t.lag_m == pytest.approx(0.075)
+        assert c.position == pytest.approx((0.0, 5.0 + 0.3 + 0.075))
+        for _ in range(30):
+            c = t.command((0.0, 5.0), None, 0.15)
+        assert t.lag_m == pytest.approx(1.0)
+        assert c.position == pytest.approx((0.0, 6.3))
+
+    def test_keeping_up_it_shrinks_back_and_without_a_period_nothing(self) -> None:
+        """A vehicle that flies its 0.15 m per command learns nothing; one that catches up
+        (0.45 m in a command) takes the lag back; no period, no lag."""
+        t = PathTracker(_straight(), **LAG_KW)
+        t.command((0.0, 5.0))
+        for k in range(1, 6):
+            t.command((0.0, 5.0 + 0.15 * k), None, 0.15)
+        assert t.lag_m == pytest.approx(0.0)
+        for _ in range(4):
+            t.command((0.0, 5.75), None, 0.15)
+        assert t.lag_m == pytest.approx(0.3)
+        t.command((0.0, 6.2), None, 0.15)
+        assert t.lag_m == pytest.approx(0.15)
+        plain = PathTracker(_straight(), **LAG_KW)
+        for _ in range(5):
+            plain.command((0.0, 5.0))
+        assert plain.lag_m == 0.0
+        with pytest.raises(ValueError, match="lag"):
+            PathTracker(_straight(), cruise_mps=1.0, accel_mps2=1.0, lag_gain=-0.1)

@@ -121,6 +121,10 @@ CROSS_GAIN_PER_S = 2.0
 CROSS_DAMPING = 1.0
 CROSS_LIMIT_MPS = 1.5
 OVERSPEED_GAIN = 1.0
+#: The tracker's lag integrator (trajectory.PathTracker, "Lag"): gain and limit, m. Our
+#: choice: half the shortfall, at most 1 m of extra lead (PX4's pull of ~1 m/s at most).
+LAG_GAIN = 0.5
+LAG_LIMIT_M = 1.0
 #: A prepared detour is flown only if its start is within this distance across the row
 #: of where the vehicle would plan from, m (it flies a straight line to the start).
 PREPARED_ACROSS_M = 0.5
@@ -180,7 +184,8 @@ def detour_tracker(points: Sequence[NE], *, cruise_mps: float, start_speed_mps: 
                        trim_gain_per_m=TRIM_GAIN_PER_M, trim_limit_m=TRIM_LIMIT_M,
                        trim_ne=trim_ne, cross_gain_per_s=CROSS_GAIN_PER_S,
                        cross_damping=CROSS_DAMPING, cross_limit_mps=CROSS_LIMIT_MPS,
-                       overspeed_gain=OVERSPEED_GAIN)
+                       overspeed_gain=OVERSPEED_GAIN, lag_gain=LAG_GAIN,
+                       lag_limit_m=LAG_LIMIT_M)
 
 
 def planning_inflation_m(config: VehicleConfig) -> float:
@@ -697,7 +702,7 @@ class AvoidanceExecutor:
                             self._plan, prefix[-1], fly.row, list(seen), escape=False),
                             name="avoid:replan")
                 cmd = path.tracker.command(
-                    here, None if s.velocity_ned is None else (vn, ve))
+                    here, None if s.velocity_ned is None else (vn, ve), predict_s)
                 if ne is not None:
                     record.flown_ne.append(_r(ne))
                 # At the rejoin point with a replan still running, fly on along the runout.

@@ -67,6 +67,16 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   sitl.tracking_lab``): 2 /s, 1.0, 1.5 m/s and 1.0 took the largest offset from 0.75 m to
   0.33 m (on a straight line: from 0.47 to 0.34 m, the floor its turbulence leaves); 3 /s
   went unstable with 0.35 s of telemetry delay, 2 /s degraded to 0.44 m there.
+* **Lag** (with ``lag_gain`` > 0 and the period ``dt_s`` given to :meth:`PathTracker.command`).
+  The carrot is placed from the vehicle, so a vehicle held back — the estimator's velocity
+  bias is whole at low speed (0.2–0.3 m/s in SIH), as much as a 110° corner's speed of
+  0.21 m/s — settles ``bias / MPC_XY_P`` behind a carrot only a few centimetres ahead and
+  never advances (a way out in the closed loop sat at its first corner until the stall
+  timeout). Each command the shortfall of the progress against the profile speed × ``dt_s``
+  (the setpoint period, vehicle seconds: nominal, so a late loop only underestimates it) is
+  integrated, × ``lag_gain``, into an extra lead clamped to [0, ``lag_limit_m``]: held back,
+  the carrot moves on at up to the profile's pace until PX4's pull beats the bias; keeping
+  up, it shrinks back.
 * **Done** when the projection is within :attr:`done_m` of the end.
 
 All positions are (north, east) metres in one frame, the caller's.
@@ -111,7 +121,8 @@ class PathTracker:
                  trim_gain_per_m: float = 0.0, trim_limit_m: float = 1.0,
                  trim_ne: NE = (0.0, 0.0), cross_gain_per_s: float = 0.0,
                  cross_damping: float = 0.0, cross_limit_mps: float = 1.5,
-                 overspeed_gain: float = 0.0) -> None:
+                 overspeed_gain: float = 0.0, lag_gain: float = 0.0,
+                 lag_limit_m: float = 1.0) -> None:
         pts = [points[0]]
         for p in points[1:]:
             if math.dist(p, pts[-1]) > 1e-6:
@@ -129,6 +140,9 @@ class PathTracker:
                 and overspeed_gain >= 0):
             msg = "cross_gain_per_s, cross_damping, cross_limit_mps, overspeed_gain must be >= 0"
             raise ValueError(msg)
+        if not (lag_gain >= 0 and lag_limit_m >= 0):
+            msg = "lag_gain and lag_limit_m must be >= 0"
+            raise ValueError(msg)
         self.points = tuple(pts)
         self.cruise_mps = cruise_mps
         self.accel_mps2 = accel_mps2
@@ -142,6 +156,9 @@ class PathTracker:
         self.cross_damping = cross_damping
         self.cross_limit_mps = cross_limit_mps
         self.overspeed_gain = overspeed_gain
+        self.lag_gain = lag_gain
+        self.lag_limit_m = lag_limit_m
+        self._lag = 0.0
         self._cum = [0.0]
         for a, b in pairwise(pts):
             self._cum.append(self._cum[-1] + math.dist(a, b))
@@ -215,11 +232,22 @@ class PathTracker:
                 best_s, best_d = s, d
         return best_s, best_d
 
-    def command(self, position: NE, velocity: NE | None = None) -> Command:
+    @property
+    def lag_m(self) -> float:
+        """The extra lead learnt so far (module docstring, "Lag"), metres."""
+        return self._lag
+
+    def command(self, position: NE, velocity: NE | None = None,
+                dt_s: float | None = None) -> Command:
         """The setpoint for a vehicle at ``position``; progress only moves forward. With the
-        vehicle's ``velocity`` the feedback of the module docstring is added."""
+        vehicle's ``velocity`` the feedback of the module docstring is added; with the period
+        ``dt_s`` since the last command, the lag."""
         s, cross = self.project(position)
         advanced = max(0.0, s - self._progress)
+        if dt_s is not None and self.lag_gain > 0 and math.isfinite(s):
+            shortfall = self.speed_at(self._progress) * dt_s - advanced
+            self._lag = min(self.lag_limit_m,
+                            max(0.0, self._lag + self.lag_gain * shortfall))
         self._progress = max(self._progress, s)
         if self.trim_gain_per_m > 0 and advanced > 0:
             # The error where the vehicle is (its own projection), before the progress clamp.
@@ -230,7 +258,7 @@ class PathTracker:
         s = self._progress
         # The lead adds MPC_XY_P × lead to the speed PX4 flies: scaled with the profile, so a
         # corner taken at 0.7 m/s is not flown at 1 m/s (never under a tenth of it).
-        lead = self.lead_m * max(0.1, self.speed_at(s) / self.cruise_mps)
+        lead = self.lead_m * max(0.1, self.speed_at(s) / self.cruise_mps) + self._lag
         target_s = min(self.length_m, s + lead)
         target, tangent = self.point_at(target_s)
         along = self._trim[0] * tangent[0] + self._trim[1] * tangent[1]
