@@ -90,8 +90,14 @@ L_R = VEHICLE.mounting.l_r_m  # the radar is this far forward of the body origin
 FOV = math.radians(VEHICLE.radar.fov_azimuth_deg)
 
 
-def tracker() -> Tracker:
-    return Tracker.from_vehicle(VEHICLE)
+def tracker(*, fused_width_n: int | None = None) -> Tracker:
+    """The vehicle file's tracker; with ``fused_width_n``, that many fused detections
+    before the camera's width counts (the mechanism's tests: the file's 30 take 1 s)."""
+    if fused_width_n is None:
+        return Tracker.from_vehicle(VEHICLE)
+    cfg = VEHICLE.model_copy(update={"tracker": VEHICLE.tracker.model_copy(
+        update={"fused_width_n": fused_width_n})})
+    return Tracker.from_vehicle(cfg)
 
 
 def flying_west(t: float, *, t0: float = 0.0, speed: float = 2.0, north: float = 0.0) -> Pose:
@@ -237,7 +243,7 @@ class TestPlacementInTime:
         for i in range(int(12.0 * 50) + 1):  # telemetry at 50 Hz up to now = 12 s
             history.add(flying_west(i / 50))
         pole = (1.0, -30.0)
-        tr = tracker()
+        tr = tracker(fused_width_n=2)  # the camera's 0.3 m, so the centre is the pole's
         taken = [11.5 + k / FPS for k in range(-2, 1)]
         for t in taken:
             d = detect(flying_west(t), pole, 0.3)
@@ -289,9 +295,10 @@ class TestWidth:
         assert confirmed.track.east_m == pytest.approx(-14.85 - w / 2)
 
     def test_the_camera_width_replaces_it(self) -> None:
-        """From the second fused detection the largest measured width is the track's; the
-        run is told (Updated) because the width and the centre moved."""
-        tr = tracker()
+        """From the ``fused_width_n``-th fused detection (here the second) the largest
+        measured width is the track's; the run is told (Updated) because the width and the
+        centre moved."""
+        tr = tracker(fused_width_n=2)
         pole = (0.0, -15.0)
         events: list[TrackEvent] = []
         widths: list[tuple[Source, float]] = [("radar_only", 0.0)] * 4 + [
@@ -311,6 +318,22 @@ class TestWidth:
         assert update.moved_m == pytest.approx((VEHICLE.tracker.radar_only_width_m - 0.30) / 2,
                                                abs=0.01)
         assert tr.tracks[0].width_m == 0.35  # the largest of four
+
+    def test_the_vehicle_file_waits_a_second_of_contours(self) -> None:
+        """configs/vehicle.toml: the radar-only stand-in stands until the 30th fused
+        detection (1 s of frames: a tree's first contours are its trunk), then the largest
+        measured width replaces it."""
+        assert VEHICLE.tracker.fused_width_n == round(VEHICLE.camera.fps)
+        tr = tracker()
+        pole = (0.0, -15.0)
+        for i in range(31):
+            pose = flying_west(i / FPS)
+            d = detect(pose, pole, 0.3, source="fused", measured_width=0.3 + 0.001 * i)
+            assert d is not None
+            tr.add(d, pose)
+            expected = (VEHICLE.tracker.radar_only_width_m if i < 29
+                        else pytest.approx(0.3 + 0.001 * i))
+            assert tr.tracks[0].width_m == expected, i
         assert tr.tracks[0].east_m == pytest.approx(-15.0 + 0.15 - 0.175, abs=0.01)
 
     def test_a_crown_seen_on_few_frames_is_the_width(self) -> None:
