@@ -68,8 +68,10 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   trees of Scenario B 0.15–0.3 m and passed one at 2.44 m, inside the 2.5 m safety radius.
   The price is paid on the safe side: a pole with a tree behind it on the same bearing now
   and then gets the merged contour of both and is sized up to 2.6 m (a longer detour, or no
-  path in a narrow strip). The one step down from the radar-only stand-in to the first
-  measured widths remains.
+  path in a narrow strip). The step down from the radar-only stand-in waits for
+  ``fused_width_n`` fused detections (configs/vehicle.toml: 30, one second of frames): with
+  2, a tree seen from 1 m was sized by its trunk's first contours (0.26–0.5 m) when its
+  detour was planned, and passed at 1.94 m from a 2.5 m crown in the closed loop.
 * **Updates**: a confirmed track whose centre has moved, or whose width has changed, by more
   than ``update_m`` (0.2 m, under one 0.25 m planning-grid cell) since it was last reported
   emits :class:`Updated`.
