@@ -596,3 +596,46 @@ class TestLag:
         assert plain.lag_m == 0.0
         with pytest.raises(ValueError, match="lag"):
             PathTracker(_straight(), cruise_mps=1.0, accel_mps2=1.0, lag_gain=-0.1)
+
+    def test_off_by_default_and_its_limits(self) -> None:
+        """Without ``lag_gain`` a period learns nothing; the default limit is 1 m; a limit of
+        0 (off) and of half a metre are accepted."""
+        t = PathTracker(_straight(), cruise_mps=1.0, accel_mps2=1.0, start_speed_mps=1.0)
+        for _ in range(40):
+            t.command((0.0, 5.0), None, 0.15)
+        assert t.lag_m == 0.0
+        t = PathTracker(_straight(), cruise_mps=1.0, accel_mps2=1.0, start_speed_mps=1.0,
+                        lag_gain=0.5)
+        for _ in range(40):
+            t.command((0.0, 5.0), None, 0.15)
+        assert t.lag_m == pytest.approx(1.0)
+        for limit in (0.0, 0.5):
+            t = PathTracker(_straight(), cruise_mps=1.0, accel_mps2=1.0,
+                            start_speed_mps=1.0, lag_gain=0.5, lag_limit_m=limit)
+            for _ in range(40):
+                t.command((0.0, 5.0), None, 0.15)
+            assert t.lag_m == pytest.approx(limit)
+
+
+class TestFeedbackAtTheEnds:
+    """The feedback's leg at the path's ends (``_leg_from``)."""
+
+    def test_at_the_very_end_the_last_leg_counts(self) -> None:
+        """A vehicle at L_PATH's end, 0.2 m east of the last (north) leg: pulled west, by the
+        last leg's normal."""
+        t = PathTracker(L_PATH, cruise_mps=1.0, accel_mps2=1.0, start_speed_mps=1.0,
+                        end_speed_mps=1.0, lead_m=0.3, cross_gain_per_s=2.0)
+        t.command((0.0, 9.0))
+        t.command((2.0, 10.2))
+        c = t.command((5.0, 10.2), (0.0, 0.0))
+        assert c.progress_m == pytest.approx(t.length_m)
+        assert c.velocity == pytest.approx((1.0, -0.4))
+
+    def test_no_number_earns_the_plain_profile_on_a_diagonal(self) -> None:
+        """On DIAG (every component of the tangent counts): a NaN velocity gets the profile's
+        2 m/s along the tangent, nothing else."""
+        t = PathTracker(DIAG, cruise_mps=2.0, accel_mps2=1.0, start_speed_mps=2.0,
+                        end_speed_mps=2.0, cross_gain_per_s=2.0, cross_damping=1.0)
+        t.command(_on_diag(4.0))
+        c = t.command(_on_diag(5.0, 0.1), (math.nan, 1.0))
+        assert c.velocity == pytest.approx((1.2, 1.6))
