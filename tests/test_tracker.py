@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -348,6 +349,42 @@ class TestWidth:
             assert d is not None
             tr.add(d, pose)
         assert tr.tracks[0].width_m == pytest.approx(1.5)
+
+
+    def test_one_wide_contour_keeps_the_conservative_width(self) -> None:
+        """A trunk whose crown ran out of the search window on one frame (``wide``) keeps the
+        radar-only stand-in for the rest of the run, however many narrow contours follow; a
+        pole never seen wide is sized by the camera."""
+        tr = tracker()
+        tree, pole = (0.0, -25.0), (0.0, -15.0)
+        for i in range(60):
+            pose = flying_west(i / FPS)
+            d = detect(pose, tree, 2.5, source="fused", measured_width=0.3)
+            assert d is not None
+            tr.add(replace(d, wide=(i == 3)), pose)
+        (track,) = tr.tracks
+        assert track.fused_hits == 60
+        assert track.width_m == VEHICLE.tracker.radar_only_width_m
+        assert track.width_source == "radar_only"
+        tr = tracker()
+        for i in range(60):
+            pose = flying_west(i / FPS)
+            d = detect(pose, pole, 0.3, source="fused", measured_width=0.3)
+            assert d is not None
+            tr.add(d, pose)
+        assert tr.tracks[0].width_m == pytest.approx(0.3)
+        assert tr.tracks[0].width_source == "camera"
+
+    def test_a_wide_radar_only_detection_is_not_a_crown(self) -> None:
+        """Only a contour can be wide: the flag on a radar-only detection changes nothing."""
+        tr = tracker(fused_width_n=2)
+        pole = (0.0, -15.0)
+        for i, source in enumerate(["radar_only", "fused", "fused", "fused"]):
+            pose = flying_west(i / FPS)
+            d = detect(pose, pole, 0.3, source=source, measured_width=0.3)
+            assert d is not None
+            tr.add(replace(d, wide=(source == "radar_only")), pose)
+        assert tr.tracks[0].width_m == pytest.approx(0.3)
 
 
 class TestRefinement:

@@ -240,6 +240,41 @@ class TestContourOnRenderedFrames:
         assert tree.trunk_diameter_m * 0.9 <= o.width_m <= tree.canopy_diameter_m * 1.15
 
 
+    @pytest.mark.parametrize(("distance", "altitude", "seed"),
+                             [(3.0, 1.0, 1), (8.0, 1.0, 2), (12.0, 1.0, 1), (12.0, 3.0, 1),
+                              (20.0, 2.0, 3)])
+    def test_crown_wider_than_the_window_is_wide(self, distance: float, altitude: float,
+                                                 seed: int) -> None:
+        """Scenario B's tree (0.3 m trunk to 2 m, 2.5 m crown to 5 m) from the §2.6 heights:
+        the contour measures the trunk, and says its outline runs out of the 1 m search
+        window (``wide``): the tracker then keeps the conservative width."""
+        pose = Pose(0.0, 0.0, -altitude, yaw_rad=WEST)
+        radar = sensor_position_ned(pose, MOUNT.radar_translation_m)
+        tree = Tree("tree", radar[0], radar[1] - distance - 0.15, trunk_diameter_m=0.3,
+                    trunk_height_m=2.0, canopy_diameter_m=2.5, canopy_top_m=5.0)
+        renderer = CameraRenderer(Scene("t", (tree,), ground_down_m=MOUNT.h_u_m),
+                                  VEHICLE.camera, MOUNT, width=W, height=H, seed=seed)
+        o = extract_obstacle(renderer.render(pose), distance, 0.0, extrinsics=EXT,
+                             camera=renderer.camera, params=PARAMS)
+        assert o.source == "fused"
+        assert o.width_m < 1.5  # the trunk: why the flag is needed
+        assert o.wide
+
+    @pytest.mark.parametrize(("distance", "altitude", "seed"),
+                             [(4.0, 1.0, 1), (10.0, 1.0, 2), (15.0, 2.0, 3), (8.0, 3.0, 1),
+                              (20.0, 3.0, 2)])
+    def test_pole_is_never_wide(self, distance: float, altitude: float, seed: int) -> None:
+        """An 8 m pole against the rendered field and sky is measured, never ``wide``."""
+        pose = Pose(0.0, 0.0, -altitude, yaw_rad=WEST)
+        radar = sensor_position_ned(pose, MOUNT.radar_translation_m)
+        scene = pole_scene(radar[0], radar[1] - distance - 0.15)
+        renderer = CameraRenderer(scene, VEHICLE.camera, MOUNT, width=W, height=H, seed=seed)
+        o = extract_obstacle(renderer.render(pose), distance, 0.0, extrinsics=EXT,
+                             camera=renderer.camera, params=PARAMS)
+        assert o.source == "fused"
+        assert not o.wide
+        assert o.width_m == pytest.approx(0.3, abs=0.08)
+
 class TestFrameClock:
     def test_thirty_frames_per_simulated_second(self) -> None:
         """Asked every millisecond of simulated time, 30 frames per second, evenly spaced."""

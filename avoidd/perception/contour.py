@@ -31,12 +31,15 @@ The steps of Figure 4, each a function here:
    are merged in (the two sides of a pole whose top is outside the view are two outlines).
 5. **Size** (:class:`ContourMatch`). Only the outline's own edge pixels are measured. Rows that
    run out of the window on either side belong to something wider than any obstacle looked for
-   (the horizon, a furrow, a tree line) and are dropped; rows with a gap between their outline
-   pixels show both sides. On those, each side is placed at the peak of the image gradient
-   next to it, to a fraction of a pixel (Canny's edge pixel sits on either side of the step,
-   which would be worth 3 % of a 30-pixel pole), and the *median* span is the width (a
-   crossarm or a patch of texture touching the pole widens a few rows, not the median). The
-   obstacle's axis ``u = a + b·v`` takes its slope from the straighter of its two sides (the
+   (the horizon, a furrow, a tree line) and are dropped — and counted: ``min_height_px`` of them
+   or more make the obstacle ``wide`` (a tree's crown joined to its trunk; the width measured is
+   the trunk's, and the tracker keeps its conservative width; a horizon or a furrow is a row or
+   two). Rows with a gap between their outline pixels show both sides. On those, each side is
+   placed at the peak of the image gradient next to it, to a fraction of a pixel (Canny's edge
+   pixel sits on either side of the step, which would be worth 3 % of a 30-pixel pole), and the
+   *median* span is the width (a crossarm or a patch of texture touching the pole widens a few
+   rows, not the median).
+   The obstacle's axis ``u = a + b·v`` takes its slope from the straighter of its two sides (the
    side with more rows within 3 px of one line: poles lean, and one side may be invisible
    against the sky; slopes beyond 30° count as upright) and its offset from the median centre.
    The height is the vertical extent of the outline's rows within one width of that axis,
@@ -53,7 +56,11 @@ The steps of Figure 4, each a function here:
 **Known limits** (see ``avoidd bench fusion``): a pole seen from one side only (the lit side
 as bright as the sky) is measured on the few rows that show both sides, which can be far too
 narrow; wires joined to a pole's top and ground texture joined to its base can pull its axis
-and stretch its box (two of the six real pole photos).
+and stretch its box (two of the six real pole photos). The same joined wires or texture can
+make a pole ``wide`` (searched two pole widths about their column, three of the six photos
+have 19–400 rows running out): such a pole keeps the tracker's conservative width, a longer
+detour, never a shorter one. A tree whose crown is not joined to its trunk's outline is not
+``wide``, and is sized by its trunk.
 
 **Reduced images** (``extract(..., reduction=2)``). Decoding a JPEG at half its size (libjpeg's DCT
 scaling) and searching a quarter of the pixels costs about half as much CPU as full resolution
@@ -238,6 +245,8 @@ class ContourMatch:
     takes them. ``clipped``: the outline reaches the image border, or the window's where the
     window is inside the image, so the size is a lower bound. ``two_sided_rows`` counts the
     rows that show both sides; with none, ``width_px`` is only the outline's thickness.
+    ``wide_rows`` counts the rows that run out of the window on either side (dropped from the
+    width: module docstring, step 5).
     """
 
     bbox_px: BBox
@@ -249,6 +258,7 @@ class ContourMatch:
     clipped: bool
     contours: tuple[npt.NDArray[np.int32], ...]
     two_sided_rows: int
+    wide_rows: int = 0
 
     def centre_u(self, v: float) -> float:
         """The axis column at row ``v``, clamped to the obstacle's rows."""
@@ -502,7 +512,7 @@ def _measure(out: _Outlines, chosen: list[int], window: SearchWindow,
         bbox_px=bbox, extent_px=extent, width_px=width_row / math.hypot(1.0, b),
         height_px=float(bottom - top), axis=(a, b), area_px=int(mask.sum()),
         clipped=bool(wider or at_image or at_window), contours=contours,
-        two_sided_rows=int(both.sum()))
+        two_sided_rows=int(both.sum()), wide_rows=int((~inside).sum()))
 
 
 def candidates(image_bgr: Image, window: SearchWindow, params: ContourParams
@@ -613,7 +623,8 @@ def _extract(image_bgr: Image, range_m: float, azimuth_rad: float, extrinsics: E
     obstacle = Obstacle(t=t, range_m=range_m, azimuth_rad=azimuth,
                         position_m=(float(position[0]), float(position[1]), float(position[2])),
                         width_m=width_m, height_m=height_m, bbox_px=match.bbox_px,
-                        source="fused", area_px=match.area_px, clipped=match.clipped)
+                        source="fused", area_px=match.area_px, clipped=match.clipped,
+                        wide=match.wide_rows >= p.min_height_px)
     return Extraction(obstacle, match, window)
 
 

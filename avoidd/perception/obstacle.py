@@ -38,6 +38,10 @@ class Obstacle:
       :func:`avoidd.perception.contour.extract`, has fewer; 0 for ``"radar_only"``).
     * ``clipped``: the contour reaches the image or search-window border, so the size is a lower
       bound.
+    * ``wide``: the outline has a part wider than the search window — at least the minimum
+      outline height of rows that run out of it (:func:`avoidd.perception.contour.extract`):
+      a tree's crown on its trunk. ``width_m`` is then the narrow part's; the obstacle is wider
+      than the camera measured (:mod:`avoidd.perception.tracker`, "Width").
     """
 
     t: float
@@ -50,6 +54,7 @@ class Obstacle:
     source: Source
     area_px: int = 0
     clipped: bool = False
+    wide: bool = False
 
     @property
     def centre_m(self) -> tuple[float, float, float]:
@@ -66,4 +71,5 @@ class Obstacle:
             "height_m": self.height_m,
             "bbox_px": list(self.bbox_px) if self.bbox_px is not None else None,
             "source": self.source, "area_px": self.area_px, "clipped": self.clipped,
+            "wide": self.wide,
         }

@@ -71,7 +71,14 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   path in a narrow strip). The step down from the radar-only stand-in waits for
   ``fused_width_n`` fused detections (configs/vehicle.toml: 30, one second of frames): with
   2, a tree seen from 1 m was sized by its trunk's first contours (0.26–0.5 m) when its
-  detour was planned, and passed at 1.94 m from a 2.5 m crown in the closed loop.
+  detour was planned, and passed at 1.94 m from a 2.5 m crown in the closed loop. Even
+  with 30, a tree seen from 1 m was planned round 1.15 m of that crown (and passed at 2.42 m):
+  the contour search is sized for poles (``max_obstacle_width_m``, 1 m), so a crown wider than
+  its window is dropped from every width it measures. A track with one ``wide`` fused
+  detection (an outline with a part wider than the window: the crown on the trunk,
+  :class:`~avoidd.perception.obstacle.Obstacle`) keeps the radar-only stand-in as its
+  least width for the rest of the run. A crown wider than ``radar_only_width_m`` is
+  therefore still sized short: set it for the widest tree of the field.
 * **Updates**: a confirmed track whose centre has moved, or whose width has changed, by more
   than ``update_m`` (0.2 m, under one 0.25 m planning-grid cell) since it was last reported
   emits :class:`Updated`.
@@ -222,10 +229,11 @@ class _TrackState:
     confirmed: bool = False
     stale: bool = False
     reported: tuple[float, float, float] | None = None
+    wide: bool = False
 
     def width(self, fused_width_n: int) -> tuple[float, WidthSource]:
         measured = _upper_quantile(self.fused_widths, WIDTH_QUANTILE)
-        if self.fused_hits >= fused_width_n:
+        if self.fused_hits >= fused_width_n and not self.wide:
             return measured, "camera"
         return max(self.radar_only_width_m, measured), "radar_only"
 
@@ -331,7 +339,7 @@ class Tracker:
         events = self._age(t)
         fused = obstacle.source == "fused"
         c = self.config
-        own_width = obstacle.width_m if fused else c.radar_only_width_m
+        own_width = obstacle.width_m if fused and not obstacle.wide else c.radar_only_width_m
         bearing = math.radians(pose.heading_deg) + obstacle.azimuth_rad
         sigma = self.sigma_m(obstacle.range_m)
         sample = _Sample(face_n, face_e, math.cos(bearing), math.sin(bearing), sigma * sigma,
@@ -346,6 +354,7 @@ class Tracker:
             self._next_id += 1
             self._tracks.append(track)
         self._hit(track, sample, t, fused, obstacle.width_m, obstacle.height_m)
+        track.wide = track.wide or (fused and obstacle.wide)
         self.last_track_id = track.id
         events.extend(self._report(track, t))
         return events
