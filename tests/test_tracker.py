@@ -379,7 +379,8 @@ class TestWidth:
         """Only a contour can be wide: the flag on a radar-only detection changes nothing."""
         tr = tracker(fused_width_n=2)
         pole = (0.0, -15.0)
-        for i, source in enumerate(["radar_only", "fused", "fused", "fused"]):
+        sources: list[Source] = ["radar_only", "fused", "fused", "fused"]
+        for i, source in enumerate(sources):
             pose = flying_west(i / FPS)
             d = detect(pose, pole, 0.3, source=source, measured_width=0.3)
             assert d is not None
