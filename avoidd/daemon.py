@@ -9,7 +9,9 @@ control socket (issue 10).
         await stop_requested.wait()
 
 Start order (each step a log event, and ``status()["problems"]`` says what it waits for):
-``daemon.configs_valid`` → ``daemon.sensors_opened`` (:class:`~avoidd.service.Sensing`) →
+``daemon.configs_valid`` → ``planning.worker_started`` (the detours' planning process,
+:mod:`avoidd.flight.planning_worker`; a failure is logged and detours are planned in threads)
+→ ``daemon.sensors_opened`` (:class:`~avoidd.service.Sensing`) →
 ``daemon.vehicle_connected`` (MAVSDK, global position and home) → ``daemon.sensors_delivering``
 → ``daemon.ready``. The configs are checked before the daemon exists (:mod:`avoidd.cli.serve`);
 invalid ones are exit 2, the only start failure that ends the process.
@@ -124,6 +126,7 @@ from avoidd.errors import (
     FlightError,
     SensorError,
 )
+from avoidd.flight.planning_worker import PlanningWorker
 from avoidd.flight.spray_run import (
     MAX_TAKEOFF_OFFSET_M,
     MIN_BATTERY_PERCENT,
@@ -387,6 +390,7 @@ class Daemon:
         self._fields: dict[str, FieldEntry] = {}
         self._sensing: Sensing | None = None
         self._vehicle: Vehicle | None = None
+        self._planner = PlanningWorker()   # the detours' own process (started in bring-up)
         self._up = False                   # the start order went through
         self._up_event = asyncio.Event()
         self._stopping = False
@@ -458,6 +462,7 @@ class Daemon:
                     await self._vehicle.aclose()
                 if self._sensing is not None:
                     await self._sensing.aclose()
+                await self._planner.aclose()
                 for beat in self._beats:
                     if self._pinger is not None:
                         self._pinger.unregister(beat)
@@ -489,6 +494,7 @@ class Daemon:
     async def _bring_up(self) -> None:
         """The start order (module docstring), each missing device retried."""
         retry = self.configs.service.service.retry_s
+        await self._planner.start()  # a failure is logged; detours are then planned in threads
         while self._sensing is None:
             fusion = Heartbeat("fusion", fusion_max_age_s(self.vehicle_cfg))
             sensing = Sensing(self.vehicle_cfg, heartbeat=fusion.beat)
@@ -1038,7 +1044,7 @@ class Daemon:
             self._sensing, self._vehicle, entry.route, self.vehicle_cfg, field_cfg=entry.config,
             progress=self.progress_path(entry.stem), metrics=self.metrics_path(entry.stem),
             fresh=fresh, time_scale=self.time_scale, on_avoid_start=avoid_started,
-            heartbeat=beat.beat)
+            heartbeat=beat.beat, planner=self._planner)
         active = ActiveRun(entry, entry.route, run, perception, mode)
         holder.append(active)
         self._active = active

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 
 class AvoiddError(Exception):
@@ -105,6 +106,16 @@ class NoPathError(AvoiddError):
         super().__init__(
             f"no path from {start} to {goal} ({method}: {expanded} cells expanded){detail}"
         )
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Pickled by its fields (keyword-only ones included): it crosses from the planning
+        # worker's process (avoidd.flight.planning_worker).
+        return (_no_path_error, (self.start, self.goal, self.method, self.expanded, self.reason))
+
+
+def _no_path_error(start: tuple[int, int], goal: tuple[int, int], method: str, expanded: int,
+                   reason: str) -> NoPathError:
+    return NoPathError(start, goal, method=method, expanded=expanded, reason=reason)
 
 
 class CoverageError(AvoiddError):

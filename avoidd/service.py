@@ -80,6 +80,7 @@ import structlog
 from avoidd._aio import TaskOwner
 from avoidd.config import FieldConfig, SensingConfig, VehicleConfig
 from avoidd.errors import AvoiddError, FlightError
+from avoidd.flight.planning_worker import PlanningWorker
 from avoidd.flight.spray_run import RunResult, RunState, SprayRun, plan_spray_route
 from avoidd.flight.state import PositionNed, VehicleState
 from avoidd.flight.vehicle import Vehicle
@@ -505,19 +506,20 @@ async def fly_field(vehicle_cfg: VehicleConfig, field_cfg: FieldConfig, url: str
                     connect_timeout_s: float = 60.0) -> RunResult:
     """``avoidd run``: sensors up, vehicle connected, sensors delivering, then the run.
 
-    Start order (each step logged): the route, the sensors opened (a wrong port or source
-    raises here, before anything flies), the vehicle connected, the sensors delivering. The
-    perception is closed before the vehicle and the sensors, whatever happens.
+    Start order (each step logged): the route, the planning process
+    (:class:`~avoidd.flight.planning_worker.PlanningWorker`), the sensors opened (a wrong port
+    or source raises here, before anything flies), the vehicle connected, the sensors
+    delivering. The perception is closed before the vehicle and the sensors, whatever happens.
     """
     route = plan_spray_route(field_cfg, vehicle_cfg)
     log.info("run.route_planned", field=route.field_name, rows=len(route.rows),
              items=len(route.items), spray_m=round(route.spray_length_m, 1))
-    async with Sensing(vehicle_cfg) as sensing, \
+    async with PlanningWorker() as planner, Sensing(vehicle_cfg) as sensing, \
             Vehicle.connect(url, timeout=connect_timeout_s) as vehicle:
         await sensing.wait_delivering()
         run, perception = new_run(sensing, vehicle, route, vehicle_cfg, field_cfg=field_cfg,
                                   progress=progress, metrics=metrics, fresh=fresh,
-                                  time_scale=time_scale)
+                                  time_scale=time_scale, planner=planner)
         async with perception:
             return await run.run()
 
@@ -527,11 +529,13 @@ def new_run(sensing: Sensing, vehicle: Vehicle, route: Route, vehicle_cfg: Vehic
             fresh: bool = False, time_scale: float = 1.0,
             on_avoid_start: Callable[[tuple[int, ...], str], None] | None = None,
             heartbeat: Callable[[], None] | None = None,
+            planner: PlanningWorker | None = None,
             ) -> tuple[SprayRun, Perception]:
     """One :class:`SprayRun` and the :class:`Perception` that feeds it, wired together (the
     manoeuvre and setpoint hooks for the latency metrics); ``on_avoid_start`` is called too
     (``avoidd serve`` keeps the detour's start for its status); ``heartbeat`` is the flight
-    loop's (:class:`SprayRun`). Start the perception (``async
+    loop's (:class:`SprayRun`); ``planner`` the planning process the run's detours are
+    planned in (None: in threads). Start the perception (``async
     with``) around ``run.run()``."""
     perception: Perception | None = None
 
@@ -552,7 +556,7 @@ def new_run(sensing: Sensing, vehicle: Vehicle, route: Route, vehicle_cfg: Vehic
     run = SprayRun(vehicle, route, vehicle_cfg, field_cfg=field_cfg, progress_path=progress,
                    metrics_path=metrics, fresh=fresh, time_scale=time_scale,
                    before_setpoint=hook, on_avoid_start=started, heartbeat=heartbeat,
-                   on_first_setpoint=first_setpoint)
+                   on_first_setpoint=first_setpoint, planner=planner)
     perception = Perception(sensing, vehicle, run, vehicle_cfg, time_scale=time_scale)
     return run, perception
 

@@ -21,6 +21,7 @@ from avoidd.flight.vehicle import Vehicle
 from avoidd.perception.obstacle import Obstacle, Source
 from avoidd.perception.pose_history import Pose, PoseHistory
 from avoidd.perception.tracker import (
+    WIDE_FRACTION,
     WIDTH_QUANTILE,
     Confirmed,
     Reacquired,
@@ -351,29 +352,51 @@ class TestWidth:
         assert tr.tracks[0].width_m == pytest.approx(1.5)
 
 
-    def test_one_wide_contour_keeps_the_conservative_width(self) -> None:
-        """A trunk whose crown ran out of the search window on one frame (``wide``) keeps the
-        radar-only stand-in for the rest of the run, however many narrow contours follow; a
-        pole never seen wide is sized by the camera."""
+    def test_a_crown_on_a_quarter_of_the_frames_keeps_the_conservative_width(self) -> None:
+        """A trunk whose crown runs out of the search window (``wide``) on one frame in four
+        keeps the radar-only stand-in for the rest of the run, however many narrow contours
+        follow; a pole wide on a few frames (fewer than a quarter) is sized by the camera."""
         tr = tracker()
         tree, pole = (0.0, -25.0), (0.0, -15.0)
-        for i in range(60):
+        for i in range(90):
             pose = flying_west(i / FPS)
             d = detect(pose, tree, 2.5, source="fused", measured_width=0.3)
             assert d is not None
-            tr.add(replace(d, wide=(i == 3)), pose)
+            tr.add(replace(d, wide=(i < 40 and i % 4 == 0)), pose)
+            assert tr.tracks[0].width_m == VEHICLE.tracker.radar_only_width_m, i
         (track,) = tr.tracks
-        assert track.fused_hits == 60
-        assert track.width_m == VEHICLE.tracker.radar_only_width_m
+        assert track.fused_hits == 90
         assert track.width_source == "radar_only"
         tr = tracker()
-        for i in range(60):
+        for i in range(90):
             pose = flying_west(i / FPS)
             d = detect(pose, pole, 0.3, source="fused", measured_width=0.3)
             assert d is not None
-            tr.add(d, pose)
+            tr.add(replace(d, wide=(i % 5 == 2 and i < 30)), pose)  # 6 of 30: a fifth
         assert tr.tracks[0].width_m == pytest.approx(0.3)
         assert tr.tracks[0].width_source == "camera"
+
+    def test_wide_is_judged_from_the_width_switch_on(self) -> None:
+        """Before ``fused_width_n`` fused detections the stand-in holds anyway; from then on
+        the share of wide ones decides, once and for good."""
+        assert WIDE_FRACTION == 0.25
+        n = VEHICLE.tracker.fused_width_n
+        tr = tracker()
+        pole = (0.0, -15.0)
+        widths = []
+        for i in range(n + 40):
+            pose = flying_west(i / FPS)
+            d = detect(pose, pole, 0.3, source="fused", measured_width=0.3)
+            assert d is not None
+            # 7 wide of the first 30 (< a quarter), then wide ones until a quarter is reached.
+            wide = i in range(0, 28, 4) or i >= n + 3
+            tr.add(replace(d, wide=wide), pose)
+            widths.append(tr.tracks[0].width_m)
+        assert widths[n - 2] == VEHICLE.tracker.radar_only_width_m  # 29 fused: the stand-in
+        assert widths[n - 1] == pytest.approx(0.3)  # 7 wide of 30 at the switch
+        assert widths[n + 3] == pytest.approx(0.3)  # 8 of 34
+        assert widths[n + 4] == VEHICLE.tracker.radar_only_width_m  # 9 of 35: a quarter
+        assert widths[-1] == VEHICLE.tracker.radar_only_width_m
 
     def test_a_wide_radar_only_detection_is_not_a_crown(self) -> None:
         """Only a contour can be wide: the flag on a radar-only detection changes nothing."""

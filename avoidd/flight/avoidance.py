@@ -24,9 +24,12 @@ enough (from motion), and the paper's brake-then-plan is the fallback:
    between the planned and the flown track, and the field outside its boundary, on the
    row-aligned grid of ``grid_extent_m`` at ``grid_resolution_m``, and plans with
    ``planner_method`` (§2.4) to the rejoin point on the current row beyond the obstacles. The
-   planner is pure CPU work and runs in a worker thread (``asyncio.to_thread``) so telemetry
-   keeps flowing. :class:`~avoidd.errors.NoPathError` from the stop → the vehicle stays in
-   Hold and the outcome says why.
+   planner is pure CPU work and runs in the run's
+   :class:`~avoidd.flight.planning_worker.PlanningWorker` process when it has one (never
+   sharing the interpreter lock with the event loop), else in a worker thread
+   (``asyncio.to_thread``), so telemetry keeps flowing.
+   :class:`~avoidd.errors.NoPathError` from the stop → the vehicle stays in Hold and the
+   outcome says why.
 4. **Fly.** The planned polyline (extended :data:`REJOIN_RUNOUT_M` along the row) is flown
    as a continuous path by :class:`~avoidd.planning.trajectory.PathTracker`: every
    :data:`SETPOINT_PERIOD_S` a position setpoint :data:`CARROT_LEAD_M` ahead of the vehicle's
@@ -65,7 +68,7 @@ import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from itertools import pairwise
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import structlog
 
@@ -78,6 +81,9 @@ from avoidd.planning.detour import Detour, detour_conflict, plan_detour
 from avoidd.planning.geo import LocalFrame
 from avoidd.planning.raster import Circle, clearance_m, inflation_m
 from avoidd.planning.trajectory import PathTracker, extend, remainder, section
+
+if TYPE_CHECKING:
+    from avoidd.flight.planning_worker import PlanningWorker
 
 log = structlog.get_logger()
 
@@ -336,8 +342,10 @@ class AvoidanceExecutor:
     def __init__(self, vehicle: Vehicle, route: Route, config: VehicleConfig, frames: Frames,
                  *, field_cfg: FieldConfig | None = None, pump_actuator: int = 1,
                  pump_off: float = -1.0, before_setpoint: SetpointHook | None = None,
-                 on_first_setpoint: Callable[[], None] | None = None) -> None:
+                 on_first_setpoint: Callable[[], None] | None = None,
+                 planner: PlanningWorker | None = None) -> None:
         self._v = vehicle
+        self._planner = planner
         self._route = route
         self._cfg = config
         self._frames = frames
@@ -409,8 +417,7 @@ class AvoidanceExecutor:
                     prepared, here, ahead, fly)
                 record.prepared = detour is not None
                 if detour is None:
-                    detour = await asyncio.to_thread(self._plan, ahead, row, list(obstacles),
-                                                     escape=False)
+                    detour = await self._plan_async(ahead, row, list(obstacles), escape=False)
             except NoPathError as err:
                 if not brake_if_no_path:
                     record.outcome, record.reason = "deferred", str(err)
@@ -455,7 +462,7 @@ class AvoidanceExecutor:
                  planning_inflation_m=self.inflation_m)
         t_plan = time.monotonic()
         try:
-            detour = await asyncio.to_thread(self._plan, here, row, known, escape=True)
+            detour = await self._plan_async(here, row, known, escape=True)
         except NoPathError as err:
             record.outcome, record.reason = "no_path", str(err)
             record.plan_time_s = time.monotonic() - t_plan
@@ -484,8 +491,8 @@ class AvoidanceExecutor:
         to be when the run triggers it) against ``obstacles`` as known now; None when there
         is no path from there (the trigger plans again, and defers or brakes as it must)."""
         try:
-            return await asyncio.to_thread(self._plan, start, self._route.rows[row_index],
-                                           list(obstacles), escape=False)
+            return await self._plan_async(start, self._route.rows[row_index], list(obstacles),
+                                          escape=False)
         except NoPathError as err:
             log.info("avoid.prepare_no_path", row=row_index, start_ne=_r(start), reason=str(err))
             return None
@@ -538,15 +545,27 @@ class AvoidanceExecutor:
             log.warning("avoid.brake_slow", timeout_s=BRAKE_TIMEOUT_S)
             return self._v.state
 
+    def _plan_args(self, escape: bool) -> dict[str, Any]:
+        av = self._cfg.avoidance
+        return {"resolution_m": av.grid_resolution_m, "extent_m": av.grid_extent_m,
+                "inflation_m": self.inflation_m, "method": av.planner_method,
+                "field_ne": self._field_ne, "zones_ne": self._zones_ne,
+                "reach_m": self._cfg.airframe.wheelbase_m / 2 if escape else None,
+                "rejoin_angle_deg": REJOIN_ANGLE_DEG}
+
     def _plan(self, start: NE, row: Row, obstacles: Sequence[Circle], *,
               escape: bool) -> Detour:
-        av = self._cfg.avoidance
-        return plan_detour(
-            start, row, list(obstacles), resolution_m=av.grid_resolution_m,
-            extent_m=av.grid_extent_m, inflation_m=self.inflation_m,
-            method=av.planner_method, field_ne=self._field_ne, zones_ne=self._zones_ne,
-            reach_m=self._cfg.airframe.wheelbase_m / 2 if escape else None,
-            rejoin_angle_deg=REJOIN_ANGLE_DEG)
+        """The detour from ``start`` (step 3 of the module docstring), here and now."""
+        return plan_detour(start, row, list(obstacles), **self._plan_args(escape))
+
+    async def _plan_async(self, start: NE, row: Row, obstacles: list[Circle], *,
+                          escape: bool) -> Detour:
+        """:meth:`_plan` in the planning worker's process when the run has one, else in a
+        thread."""
+        args = self._plan_args(escape)
+        if self._planner is not None:
+            return await self._planner.plan(start, row, obstacles, **args)
+        return await asyncio.to_thread(plan_detour, start, row, obstacles, **args)
 
     def _note_plan(self, record: DetourRecord, detour: Detour, row_index: int) -> None:
         av = self._cfg.avoidance
@@ -698,8 +717,8 @@ class AvoidanceExecutor:
                         log.warning("avoid.replan", kind=conflict[0], obstacle=conflict[1],
                                     metres=round(conflict[2], 2), from_ne=_r(prefix[-1]),
                                     splice_m=round(_length(prefix), 2), obstacles=len(seen))
-                        pending = asyncio.create_task(asyncio.to_thread(
-                            self._plan, prefix[-1], fly.row, list(seen), escape=False),
+                        pending = asyncio.create_task(self._plan_async(
+                            prefix[-1], fly.row, list(seen), escape=False),
                             name="avoid:replan")
                 cmd = path.tracker.command(
                     here, None if s.velocity_ned is None else (vn, ve), predict_s)

@@ -65,10 +65,12 @@ Choices
   faster than real time it is multiplied by ``time_scale``, because each wall second of
   avoidd's latency is that many seconds of simulated flight. Obstacles off the rows (in
   turns, transits) are not acted on yet.
-* **Prepared detours.** Planning takes 10–270 ms of wall time (the improved A* in a thread,
-  sharing the interpreter with the fusion loop), all of it latency if it starts at the
-  trigger. So while the nearest obstacle ahead on the row is within :data:`PREPARE_AHEAD_S`
-  of flight beyond the planning horizon, the detour is planned ahead
+* **Prepared detours.** Planning takes 0.5–3 ms of CPU, but in a thread, sharing the
+  interpreter with the fusion loop, 10–270 ms of wall time (``planner``: a
+  :class:`~avoidd.flight.planning_worker.PlanningWorker` plans in a process of its own), and
+  all of it is latency if it starts at the trigger. So while the nearest obstacle ahead on
+  the row is within :data:`PREPARE_AHEAD_S` of flight beyond the planning horizon, the detour
+  is planned ahead
   (:meth:`~avoidd.flight.avoidance.AvoidanceExecutor.prepare`) from the point the trigger
   would plan from — where the vehicle will be when the obstacle reaches the horizon (or the
   retry point of a deferred plan), ``lead_s`` of flight on, plus :data:`PREPARE_SLACK_S` —
@@ -134,7 +136,7 @@ import time
 from collections.abc import Callable, Coroutine
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import structlog
 
@@ -156,6 +158,9 @@ from avoidd.planning.coverage import Route, next_item_on_row, plan_route
 from avoidd.planning.detour import Detour, warning_distance_m
 from avoidd.planning.geo import LocalFrame
 from avoidd.planning.raster import Circle, inflation_m
+
+if TYPE_CHECKING:
+    from avoidd.flight.planning_worker import PlanningWorker
 
 log = structlog.get_logger()
 T = TypeVar("T")
@@ -363,7 +368,8 @@ class SprayRun:
                  avoid_from_motion: bool = True,
                  on_avoid_start: Callable[[tuple[int, ...], str], None] | None = None,
                  heartbeat: Callable[[], None] | None = None,
-                 on_first_setpoint: Callable[[], None] | None = None) -> None:
+                 on_first_setpoint: Callable[[], None] | None = None,
+                 planner: PlanningWorker | None = None) -> None:
         if not time_scale > 0:
             msg = f"time_scale must be > 0, got {time_scale!r}"
             raise ValueError(msg)
@@ -381,6 +387,7 @@ class SprayRun:
         self._from_motion = avoid_from_motion
         self._on_avoid_start = on_avoid_start
         self._on_first_setpoint = on_first_setpoint
+        self._planner = planner
         self._trigger: dict[str, float] = {}
         self._trigger_t: float | None = None
         self._retry_ahead_m = math.inf
@@ -1098,7 +1105,8 @@ class SprayRun:
         return AvoidanceExecutor(self._v, self._route, self._cfg, self._frames,
                                  field_cfg=self._field, pump_actuator=PUMP_ACTUATOR,
                                  pump_off=PUMP_OFF, before_setpoint=self._before_setpoint,
-                                 on_first_setpoint=self._on_first_setpoint)
+                                 on_first_setpoint=self._on_first_setpoint,
+                                 planner=self._planner)
 
     async def _avoid(self, row_index: int, hits: list[int], late: bool) -> str | None:
         """One manoeuvre; None when the mission resumed, else why the run ended (held)."""

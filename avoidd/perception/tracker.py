@@ -74,11 +74,16 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   detour was planned, and passed at 1.94 m from a 2.5 m crown in the closed loop. Even
   with 30, a tree seen from 1 m was planned round 1.15 m of that crown (and passed at 2.42 m):
   the contour search is sized for poles (``max_obstacle_width_m``, 1 m), so a crown wider than
-  its window is dropped from every width it measures. A track with one ``wide`` fused
-  detection (an outline with a part wider than the window: the crown on the trunk,
-  :class:`~avoidd.perception.obstacle.Obstacle`) keeps the radar-only stand-in as its
-  least width for the rest of the run. A crown wider than ``radar_only_width_m`` is
-  therefore still sized short: set it for the widest tree of the field.
+  its window is dropped from every width it measures. A ``wide`` fused detection is an
+  outline with a part wider than the window (the crown on the trunk,
+  :class:`~avoidd.perception.obstacle.Obstacle`): a track whose fused detections are at
+  least :data:`WIDE_FRACTION` wide when the camera's width would replace the stand-in (the
+  ``fused_width_n``-th) or at any later one keeps the radar-only stand-in as its least
+  width for the rest of the run. Rendered, Scenario B's tree is wide on 40–100 % of the
+  frames (from 20 m in, at 1–3 m), its trunk's measured 0.3 m on the rest; an 8 m pole on
+  none, and in the closed loop on a few (with one frame enough, every pole at 2–3 m of the
+  full bench was flown round as 2.5 m wide). A crown wider than ``radar_only_width_m`` is
+  still sized short: set it for the widest tree of the field.
 * **Updates**: a confirmed track whose centre has moved, or whose width has changed, by more
   than ``update_m`` (0.2 m, under one 0.25 m planning-grid cell) since it was last reported
   emits :class:`Updated`.
@@ -125,6 +130,9 @@ if TYPE_CHECKING:
 MAX_SAMPLES = 200
 #: The quantile of the fused widths a track is given (module docstring, "Width").
 WIDTH_QUANTILE = 1.0
+#: The share of a track's fused detections that must be ``wide`` for it to keep the radar-only
+#: width (module docstring, "Width").
+WIDE_FRACTION = 0.25
 
 WidthSource = Literal["camera", "radar_only"]
 
@@ -229,6 +237,7 @@ class _TrackState:
     confirmed: bool = False
     stale: bool = False
     reported: tuple[float, float, float] | None = None
+    wide_hits: int = 0
     wide: bool = False
 
     def width(self, fused_width_n: int) -> tuple[float, WidthSource]:
@@ -353,8 +362,8 @@ class Tracker:
             track = _TrackState(self._next_id, t, c.radar_only_width_m)
             self._next_id += 1
             self._tracks.append(track)
-        self._hit(track, sample, t, fused, obstacle.width_m, obstacle.height_m)
-        track.wide = track.wide or (fused and obstacle.wide)
+        self._hit(track, sample, t, fused, obstacle.width_m, obstacle.height_m,
+                  wide=obstacle.wide)
         self.last_track_id = track.id
         events.extend(self._report(track, t))
         return events
@@ -398,7 +407,7 @@ class Tracker:
         return best
 
     def _hit(self, track: _TrackState, sample: _Sample, t: float, fused: bool,
-             width_m: float, height_m: float) -> None:
+             width_m: float, height_m: float, *, wide: bool = False) -> None:
         track.samples.append(sample)
         track.hit_times.append(t)
         while len(track.hit_times) > self.config.confirm_n:
@@ -407,6 +416,10 @@ class Tracker:
         if fused:
             track.fused_hits += 1
             track.fused_widths.append(width_m)
+            track.wide_hits += wide
+            track.wide = track.wide or (
+                track.fused_hits >= self.config.fused_width_n
+                and track.wide_hits >= WIDE_FRACTION * track.fused_hits)
         if math.isfinite(height_m):
             track.height_m = max(track.height_m, height_m)
         track.last_t = max(track.last_t, t)
