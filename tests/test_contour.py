@@ -458,6 +458,31 @@ class TestDrawnShapes:
         assert o.width_m == pytest.approx(PARAMS.fallback_width_m + 2 * lateral)
         assert o.height_m == pytest.approx((bottom - top + 1) * 4.13 / cam.fy, rel=0.03)
 
+    @pytest.mark.parametrize(("crown_rows", "wide"), [(40, True), (0, False)])
+    def test_a_crown_on_the_trunk_makes_it_wide(self, crown_rows: int, wide: bool) -> None:
+        """A dark trunk at the radar point under a textured crown wider than the search
+        window: the trunk's width is measured, and the outline's rows that run out of the
+        window (the crown) make the obstacle ``wide``; a one-pixel line across the trunk (a
+        horizon, a wire) does not."""
+        cam = scale_camera(CAMERA, 480, 270)
+        (u, v), = project(radar_to_cartesian(6.0, 0.0), EXT, cam)[0]
+        image = np.full((270, 480, 3), 200, dtype=np.uint8)
+        x0, top = int(u) - 8, int(v) - 40
+        image[top:int(v) + 60, x0:x0 + 17] = 60  # the trunk, 17 px: 0.3 m at 6 m
+        image[int(v) + 20, :] = 120             # a line across it
+        if crown_rows:
+            cells = (np.indices((crown_rows, 480)) // 6).sum(axis=0) % 2
+            image[top - crown_rows:top] = np.where(cells[..., None], 60, 170).astype(np.uint8)
+        blurred = np.asarray(cv2.GaussianBlur(image, (0, 0), 1.0), dtype=np.uint8)
+        ex = extract(blurred, 6.0, 0.0, extrinsics=EXT, camera=cam, params=PARAMS)
+        assert ex.match is not None
+        assert ex.obstacle.source == "fused"
+        assert ex.obstacle.width_m == pytest.approx(0.3, rel=0.25)
+        assert ex.obstacle.wide is wide
+        assert (ex.match.wide_rows >= crown_rows) if wide else (
+            0 < ex.match.wide_rows < PARAMS.min_height_px)
+        assert ex.obstacle.as_dict()["wide"] is wide
+
     def test_two_bars_the_one_at_the_radar(self) -> None:
         """Of two equal bars, the one the radar band reaches is chosen."""
         image = np.full((300, 400, 3), 200, dtype=np.uint8)
