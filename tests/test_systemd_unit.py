@@ -154,6 +154,8 @@ class TestUnitSettings:
         assert value(unit, "Service", "Restart") == "on-failure"
         assert value(unit, "Service", "RestartPreventExitStatus") == "2"
         assert value(unit, "Service", "KillSignal") == "SIGTERM"
+        # The daemon stops its planning process itself; SIGTERM to the daemon alone.
+        assert value(unit, "Service", "KillMode") == "mixed"
         assert seconds(value(unit, "Service", "TimeoutStopSec")) >= 10.0
         assert value(unit, "Service", "ExecReload") == "/bin/kill -HUP $MAINPID"
         assert "PYTHONFAULTHANDLER=1" in values(unit, "Service", "Environment")
