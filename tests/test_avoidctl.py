@@ -460,14 +460,22 @@ def test_watch_in_a_real_terminal(columns: int) -> None:
     assert "avoidctl watch: stopped" in "\n".join(final[0])
 
 
+def _pane(tmux: list[str], *flags: str) -> list[str]:
+    out = subprocess.run([*tmux, "capture-pane", "-p", *flags, "-t", "watch"], check=True,
+                         capture_output=True, text=True, timeout=10).stdout
+    return [line.rstrip() for line in out.splitlines()]
+
+
 def _capture(tmux: list[str]) -> tuple[list[str], list[str]]:
-    """The pane as shown, and with wrapped lines joined (-J): equal when nothing wrapped."""
-    shown = subprocess.run([*tmux, "capture-pane", "-p", "-t", "watch"], check=True,
-                           capture_output=True, text=True, timeout=10).stdout
-    joined = subprocess.run([*tmux, "capture-pane", "-p", "-J", "-t", "watch"], check=True,
-                            capture_output=True, text=True, timeout=10).stdout
-    return ([line.rstrip() for line in shown.splitlines()],
-            [line.rstrip() for line in joined.splitlines()])
+    """The pane as shown, and with wrapped lines joined (-J): equal when nothing wrapped. Taken
+    between two equal joined captures, so that a redraw between the two is not a "wrap"."""
+    for _ in range(20):
+        before = _pane(tmux, "-J")
+        shown = _pane(tmux)
+        joined = _pane(tmux, "-J")
+        if joined == before:
+            break
+    return shown, joined
 
 
 def _wait_screen(tmux: list[str], want: str, timeout: float = 15.0) -> tuple[list[str],
