@@ -68,12 +68,13 @@ import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from itertools import pairwise
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import structlog
 
 from avoidd.config import FieldConfig, VehicleConfig
 from avoidd.errors import FlightError, NoPathError
+from avoidd.flight.planning_worker import PlanningWorker
 from avoidd.flight.state import FlightMode, PositionNed, VehicleState, VelocityNed
 from avoidd.flight.vehicle import OffboardSession, Vehicle
 from avoidd.planning.coverage import Route, Row
@@ -81,9 +82,6 @@ from avoidd.planning.detour import Detour, detour_conflict, plan_detour
 from avoidd.planning.geo import LocalFrame
 from avoidd.planning.raster import Circle, clearance_m, inflation_m
 from avoidd.planning.trajectory import PathTracker, extend, remainder, section
-
-if TYPE_CHECKING:
-    from avoidd.flight.planning_worker import PlanningWorker
 
 log = structlog.get_logger()
 
@@ -345,7 +343,8 @@ class AvoidanceExecutor:
                  on_first_setpoint: Callable[[], None] | None = None,
                  planner: PlanningWorker | None = None) -> None:
         self._v = vehicle
-        self._planner = planner
+        # Never started, a PlanningWorker plans in threads (tests, sim-run).
+        self._planner = planner if planner is not None else PlanningWorker()
         self._route = route
         self._cfg = config
         self._frames = frames
@@ -560,12 +559,9 @@ class AvoidanceExecutor:
 
     async def _plan_async(self, start: NE, row: Row, obstacles: list[Circle], *,
                           escape: bool) -> Detour:
-        """:meth:`_plan` in the planning worker's process when the run has one, else in a
-        thread."""
-        args = self._plan_args(escape)
-        if self._planner is not None:
-            return await self._planner.plan(start, row, obstacles, **args)
-        return await asyncio.to_thread(plan_detour, start, row, obstacles, **args)
+        """:meth:`_plan` in the run's planning process, or in a thread when it has none
+        (:class:`~avoidd.flight.planning_worker.PlanningWorker`)."""
+        return await self._planner.plan(start, row, obstacles, **self._plan_args(escape))
 
     def _note_plan(self, record: DetourRecord, detour: Detour, row_index: int) -> None:
         av = self._cfg.avoidance

@@ -13,13 +13,15 @@ detection).
 
 :class:`PlanningWorker` owns one worker process (``spawn``: a fresh interpreter, never a fork
 of a process that runs MAVSDK's and the camera's threads), started and warmed up with one small
-plan before the vehicle flies (:meth:`start`: the interpreter start and the imports, about
-0.5 s, are paid then), and shut down by :meth:`aclose`. One process: a plan asked for while
-another runs (a preparation overtaken by the trigger) waits the milliseconds it has left.
+plan before the vehicle flies (:meth:`start`: the interpreter start and the imports,
+0.34–0.40 s here, are paid then), and shut down by :meth:`aclose`. One process: a plan asked
+for while another runs (a preparation overtaken by the trigger) waits the milliseconds it
+has left.
 
 **Failure is never a crash in flight.** A worker process that dies (killed, out of memory) or
 cannot start is logged (``planning.worker_failed``) and replaced by planning in a thread, as
-before, for the rest of the run: slower, never absent. A plan's own errors (``NoPathError``,
+before, for the rest of its life: slower, never absent. A worker never started plans in
+threads too (the executor's default when the run has none). A plan's own errors (``NoPathError``,
 ``ValueError``) come back as they are raised (:class:`~avoidd.errors.NoPathError` pickles).
 
 **Cancellation.** A cancelled :meth:`plan` (a preparation overtaken by the trigger) returns at

@@ -79,11 +79,13 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   :class:`~avoidd.perception.obstacle.Obstacle`): a track whose fused detections are at
   least :data:`WIDE_FRACTION` wide when the camera's width would replace the stand-in (the
   ``fused_width_n``-th) or at any later one keeps the radar-only stand-in as its least
-  width for the rest of the run. Rendered, Scenario B's tree is wide on 40–100 % of the
-  frames (from 20 m in, at 1–3 m), its trunk's measured 0.3 m on the rest; an 8 m pole on
-  none, and in the closed loop on a few (with one frame enough, every pole at 2–3 m of the
-  full bench was flown round as 2.5 m wide). A crown wider than ``radar_only_width_m`` is
-  still sized short: set it for the widest tree of the field.
+  width for the rest of the run. Rendered at 3–20 m from 1, 2 and 3 m up (three seeds, eight
+  ranges each), Scenario B's tree was wide at 3 to 8 of the ranges it was found at (at every
+  one from 12 m on), its trunk's 0.3 m measured at the others; an 8 m pole at none. In the
+  closed loop a pole is wide now and then (with one wide frame enough, five of the six
+  Scenario A poles at 2–3 m of a full bench were sized 2.5 m; with a quarter, none). A crown
+  wider than ``radar_only_width_m`` is still sized short: set it for the widest tree of the
+  field.
 * **Updates**: a confirmed track whose centre has moved, or whose width has changed, by more
   than ``update_m`` (0.2 m, under one 0.25 m planning-grid cell) since it was last reported
   emits :class:`Updated`.
