@@ -52,15 +52,18 @@ or all of it in one call, :func:`fly_field`.
 * **Metrics** (``perception`` in the run's metrics document, kept current while flying): per
   confirmed track the first detection and the confirmation (seconds after the run started, and
   the range of the confirming detection), the final estimate and its width source, hits; per
-  manoeuvre the latency, wall time from the newest detection of the obstacles it avoids (the
+  manoeuvre the latency, wall time from the sensing that set it off (``basis``,
+  :meth:`Perception.on_avoid_start`): the newest detection of the obstacles it avoids (the
   receipt of its camera frame, within 17 ms of the paired radar frame; a radar-only detection's
-  radar frame), or from the run's decision when none was in view then (``basis``,
-  :meth:`Perception.on_avoid_start`): ``sense_to_command_s`` until the detour is planned and its
-  first command goes out, ``sense_to_first_setpoint_s`` until its first setpoint is handed to
-  MAVSDK (the issue's "first avoidance setpoint"), ``sense_to_setpoint_s`` until offboard runs
-  on it, PX4's acknowledgement of the mode change included (both from motion only; for a
-  stop-first manoeuvre the stop command is the avoidance command and there is no setpoint
-  yet); the sensor events; the loop's and the tracker's counters.
+  radar frame), or, when the vehicle's motion brought a known obstacle inside the horizon, the
+  receipt of that position, or the run's decision when neither applies:
+  ``sense_to_command_s`` until the detour is planned and its first command goes out,
+  ``sense_to_first_setpoint_s`` until its first setpoint is handed to MAVSDK (the issue's
+  "first avoidance setpoint"), ``sense_to_setpoint_s`` until offboard runs on it, PX4's
+  acknowledgement of the mode change included (both from motion only; for a stop-first
+  manoeuvre the stop command is the avoidance command and there is no setpoint yet), and
+  ``detection_to_first_setpoint_s`` from the newest detection whatever the basis; the sensor
+  events; the loop's and the tracker's counters.
 """
 
 from __future__ import annotations
@@ -313,6 +316,7 @@ class Perception:
         self._latencies: list[dict[str, Any]] = []
         self._pending: dict[str, Any] | None = None
         self._seen_t: float | None = None
+        self._detection_t: float | None = None
         self._on_ground = 0
         self._tracks: dict[int, dict[str, Any]] = {}
         self.report: dict[str, Any] = run.metrics.perception
@@ -353,18 +357,26 @@ class Perception:
     def on_avoid_start(self, obstacles: tuple[int, ...], start: str) -> None:
         """The run's manoeuvre hook: planned, about to command (the stop, or offboard).
 
-        The latency runs from the detection that made the run act: the newest detection of
-        the manoeuvre's obstacles before the decision (:func:`latency_origin`), when it is at
-        most :data:`IN_VIEW_S` older than the decision (the obstacle in view: that frame put it
-        inside the planning horizon), else from the decision itself (``basis = "map"``: an
-        obstacle confirmed earlier and out of the sensors' view now — on the next row, say —
-        which the vehicle's own motion brought inside the horizon; measuring from its last
-        sighting, seconds ago, is no latency)."""
-        newest, basis = latency_origin(
-            [t for i in obstacles for t in self._last_seen.get(i, ())], self._run.trigger_time)
+        The latency runs from the sensing that made the run act. When the run decided on the
+        vehicle's motion alone (:attr:`SprayRun.trigger_pose_time`: the obstacle estimates
+        unchanged since an evaluation that found nothing inside the horizon), from the receipt
+        of the position that brought the obstacle inside (``basis = "motion"``; a detection
+        that came in meanwhile moved no estimate, so it put nothing inside). Otherwise from
+        the newest detection of the manoeuvre's obstacles before the decision
+        (:func:`latency_origin`, ``basis = "detection"``), when it is at most
+        :data:`IN_VIEW_S` older than the decision, else from the decision itself (``"map"``).
+        Beside it, whatever the basis, ``detection_to_first_setpoint_s``: from that newest
+        detection (the measure before the basis was told; a motion trigger's is longer when
+        the obstacle's detections are sparse, at the edge of the field of view)."""
+        seen = [t for i in obstacles for t in self._last_seen.get(i, ())]
+        newest, basis = latency_origin(seen, self._run.trigger_time)
+        self._detection_t = newest if basis == "detection" else None
+        pose_t = self._run.trigger_pose_time
+        if pose_t is not None:
+            newest, basis = pose_t, "motion"
         self._seen_t = newest
         self._pending = {"start": start, "obstacles": list(obstacles), "basis": basis,
-                         "sense_to_command_s": self._since_seen()}
+                         "sense_to_command_s": self._since(self._seen_t)}
         if start == "stop":  # the first avoidance command is the stop itself
             self._close_latency(None)
 
@@ -372,17 +384,18 @@ class Perception:
         """The first setpoint of a manoeuvre from motion has been handed to MAVSDK (the
         mode change to offboard is still to be commanded): ``sense_to_first_setpoint_s``."""
         if self._pending is not None:
-            self._pending["sense_to_first_setpoint_s"] = self._since_seen()
+            self._pending["sense_to_first_setpoint_s"] = self._since(self._seen_t)
+            self._pending["detection_to_first_setpoint_s"] = self._since(self._detection_t)
 
     async def before_setpoint(self, index: int, _target: PositionNed) -> None:
         """The run's setpoint hook: the first setpoint of a manoeuvre from motion closes its
         latency (offboard is then running: the first setpoint was acknowledged)."""
         if index == 0 and self._pending is not None:
-            self._close_latency(self._since_seen())
+            self._close_latency(self._since(self._seen_t))
 
-    def _since_seen(self) -> float | None:
-        """Since the newest detection of the manoeuvre's obstacles when it was planned."""
-        return None if self._seen_t is None else round(time.monotonic() - self._seen_t, 4)
+    @staticmethod
+    def _since(t: float | None) -> float | None:
+        return None if t is None else round(time.monotonic() - t, 4)
 
     def _close_latency(self, to_setpoint: float | None) -> None:
         entry = self._pending

@@ -78,6 +78,13 @@ class Assessment:
         acknowledgement of the mode change included)."""
         return self._latencies("sense_to_setpoint_s")
 
+    @property
+    def detection_latencies_s(self) -> list[float]:
+        """Per manoeuvre from motion, the newest detection of its obstacles to the first
+        avoidance setpoint, whatever set it off (a motion trigger's origin is the position
+        that did; this is the measure beside it)."""
+        return self._latencies("detection_to_first_setpoint_s")
+
     def _latencies(self, *keys: str) -> list[float]:
         out = []
         for entry in self.outcome.metrics.get("perception", {}).get("latencies", []):

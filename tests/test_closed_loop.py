@@ -100,10 +100,11 @@ def test_obstacles_found_by_the_sensors_and_avoided(clean: Assessment) -> None:
     # The first setpoint goes out before offboard runs on it (the mode change's round trip).
     assert all(0 <= x["sense_to_first_setpoint_s"] <= x["sense_to_setpoint_s"]
                for x in latencies)
-    # Row 0's detour was set off by what the sensors saw then; a later one may be set off by
-    # the vehicle's motion towards an obstacle mapped earlier and out of view.
-    assert latencies[0]["basis"] == "detection"
-    assert {x["basis"] for x in latencies} <= {"detection", "map"}
+    # Set off by a detection that moved an estimate inside the horizon, or by the vehicle's
+    # motion towards an obstacle known already (from the position that did); row 0's pole was
+    # in view then, so its newest detection is measured beside.
+    assert {x["basis"] for x in latencies} <= {"detection", "motion", "map"}
+    assert latencies[0]["detection_to_first_setpoint_s"] is not None
 
 
 def test_camera_lost_the_run_goes_on_radar_only(faulted: Assessment) -> None:

@@ -15,6 +15,7 @@ import signal
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from structlog.testing import capture_logs
@@ -24,12 +25,15 @@ from avoidd.flight import Vehicle, build_mission
 from avoidd.flight.avoidance import REJOIN_ANGLE_DEG, Frames, planning_inflation_m
 from avoidd.flight.metrics import write_json_atomic
 from avoidd.flight.spray_run import (
+    PREPARE_ACROSS_JITTER_M,
+    PREPARED_WAIT_S,
     PUMP_OFF,
     PUMP_ON,
     ProgressMismatchError,
     RunError,
     RunState,
     SprayRun,
+    _Prepared,
     _RowAhead,
     load_progress,
     mission_waypoints,
@@ -159,7 +163,8 @@ class TestProgressAndMission:
         """One preparation per start and obstacle set: centimetres of jitter in the surface
         estimate (tick to tick) plan nothing again — a plan that found no path would find
         none again — but a start moved on by more than a grid cell (PREPARE_JITTER_M), or a
-        changed obstacle list, do."""
+        changed obstacle list, or a vehicle drifted across the row by more than
+        PREPARE_ACROSS_JITTER_M since (the trigger would find that start too far across), do."""
         cfg = vehicle_cfg()
         route = route_of(small_field(), cfg)
         run = SprayRun(None, route, cfg)  # type: ignore[arg-type]  # no flight: the policy
@@ -176,8 +181,8 @@ class TestProgressAndMission:
         speed = 2.0
         warning, horizon = run.warning_distance(speed), run.planning_horizon(speed)
 
-        async def tick(surface_beyond_horizon_m: float) -> None:
-            r = _RowAhead(0, 10.0, 0.0, speed, warning, horizon,
+        async def tick(surface_beyond_horizon_m: float, across_m: float = 0.0) -> None:
+            r = _RowAhead(0, 10.0, across_m, speed, warning, horizon,
                           [(0, horizon + surface_beyond_horizon_m)])
             run._row_ahead = lambda _s: r  # type: ignore[method-assign]
             run._prepare(None)  # type: ignore[arg-type]
@@ -195,6 +200,77 @@ class TestProgressAndMission:
         run._obstacles = [*run._obstacles, Circle(*row_point(route, 0, 34.0), 0.3)]
         await tick(1.5)
         assert len(starts) == 3
+        await tick(1.5, across_m=PREPARE_ACROSS_JITTER_M - 0.01)  # within the jitter
+        assert len(starts) == 3
+        await tick(1.5, across_m=PREPARE_ACROSS_JITTER_M + 0.01)
+        assert len(starts) == 4
+        row = route.rows[0]
+        assert row.along_across(*starts[3])[1] == pytest.approx(
+            row.along_across(*starts[2])[1] + PREPARE_ACROSS_JITTER_M + 0.01)
+        await tick(1.5, across_m=0.05)  # back near the line: 0.21 m from the last start
+        assert len(starts) == 4
+
+
+    @pytest.mark.asyncio
+    async def test_a_trigger_by_motion_alone_names_its_position(self) -> None:
+        """trigger_pose_time: the receipt of the position that brought an obstacle inside the
+        horizon when the estimates are those of an evaluation that found nothing inside; None
+        when a report or an update came in between (a detection may have put it inside)."""
+        from types import SimpleNamespace
+        cfg = vehicle_cfg()
+        route = route_of(small_field(), cfg)
+        run = SprayRun(None, route, cfg)  # type: ignore[arg-type]  # no flight: the policy
+        await run.report_obstacle(*row_point(route, 0, 30.0), 0.3)
+        speed = 2.0
+        warning, horizon = run.warning_distance(speed), run.planning_horizon(speed)
+
+        def evaluate(surface_ahead_m: float, t: float, on: SprayRun = run) -> bool:
+            r = _RowAhead(0, 10.0, 0.0, speed, warning, horizon, [(0, surface_ahead_m)])
+            on._row_ahead = lambda _s: r  # type: ignore[method-assign]
+            state: Any = SimpleNamespace(position_t_s=t)
+            return on._obstacle_ahead(state) is not None
+
+        assert not evaluate(horizon + 0.1, 1.0)
+        assert evaluate(horizon - 0.1, 2.0)
+        assert run.trigger_pose_time == 2.0  # nothing changed but the position
+        assert not evaluate(horizon + 0.1, 3.0)
+        await run.update_obstacle(0, *row_point(route, 0, 29.0), 0.3)
+        assert evaluate(horizon - 0.1, 4.0)
+        assert run.trigger_pose_time is None  # an estimate moved since: a detection's doing
+        fresh = SprayRun(None, route, cfg)  # type: ignore[arg-type]
+        await fresh.report_obstacle(*row_point(route, 0, 30.0), 0.3)
+        assert evaluate(horizon - 0.1, 5.0, fresh)  # no evaluation before it: not by motion
+        assert fresh.trigger_pose_time is None
+
+
+    @pytest.mark.asyncio
+    async def test_a_preparation_running_at_the_trigger_is_awaited(self) -> None:
+        """Its plan is already in the planning process (a cancel would not stop it), so the
+        trigger waits for it up to PREPARED_WAIT_S; one for another row, or still running
+        after that, is cancelled and no prepared detour is taken."""
+        cfg = vehicle_cfg()
+        route = route_of(small_field(), cfg)
+        run = SprayRun(None, route, cfg)  # type: ignore[arg-type]  # no flight: the policy
+        ready = object()
+
+        async def plan(after_s: float) -> Any:
+            await asyncio.sleep(after_s)
+            return ready
+
+        def running(row: int, after_s: float) -> asyncio.Task[Any]:
+            task = asyncio.create_task(plan(after_s))
+            run._prepared = _Prepared(row, 10.0, 0.0, (), task)
+            return task
+
+        running(0, PREPARED_WAIT_S / 5)
+        assert await run._take_prepared(0) is ready
+        late = running(0, 10 * PREPARED_WAIT_S)
+        assert await run._take_prepared(0) is None
+        assert late.cancelled()
+        other = running(1, 0.0)
+        assert await run._take_prepared(0) is None
+        assert other.cancelled()
+        assert run._prepared is None
 
 
 # ---------------------------------------------------------------------------------------------

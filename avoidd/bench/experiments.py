@@ -8,9 +8,12 @@ strip whose first row carries the obstacles where the vehicle has reached its sp
 (:func:`~avoidd.bench.flight.strip_for`). Per run: the minimum distance from the vehicle to
 each obstacle's surface (the simulator's truth), the largest offset of the flown track from
 the planned detour, each obstacle's range at confirmation and avoidd's position and width
-error, the latency of each detour: wall time from the detection that made the run act to
-the first avoidance setpoint handed to MAVSDK (the issue's measure; the target), and to
-offboard running on it (PX4's acknowledgement of the mode change included; printed beside).
+error, the latency of each detour: wall time from the sensing that made the run act (the
+detection that put the obstacle inside the planning horizon, or, when the vehicle's motion
+brought a known obstacle inside, the position that did: :meth:`avoidd.service.Perception.
+on_avoid_start`) to the first avoidance setpoint handed to MAVSDK (the issue's measure; the
+target), and, printed beside, to offboard running on it (PX4's acknowledgement of the mode
+change included) and from the newest detection whatever set the manoeuvre off.
 Printed beside Table 6 with the targets (PASS/MISS).
 
 Where the simulator makes a number easier than real flight would: no wind, no GNSS
@@ -119,6 +122,7 @@ def fly_one(spec: Spec, vehicle_file: Path, vehicle: VehicleConfig, workdir: Pat
         "max_offset_m": a.max_detour_offset_m,
         "latencies_s": a.latencies_s,
         "offboard_latencies_s": a.offboard_latencies_s,
+        "detection_latencies_s": a.detection_latencies_s,
         "obstacles": [{
             "name": r.name, "width_m": r.width_m, "min_distance_m": r.min_distance_m,
             "detected": r.track is not None,
@@ -207,10 +211,11 @@ def targets(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     ]
 
 
-def offboard_latency(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
-    """Sense to offboard *running* (PX4 acknowledged the mode change), for the report
-    beside the target: median, p99 and count."""
-    lat = [x for r in rows for x in r.get("offboard_latencies_s", [])]
+def offboard_latency(rows: Sequence[dict[str, Any]], key: str = "offboard_latencies_s"
+                     ) -> dict[str, float]:
+    """Sense to offboard *running* (PX4 acknowledged the mode change), or another of the
+    runs' latency lists (``key``), for the report beside the target: median, p99, count."""
+    lat = [x for r in rows for x in r.get(key, [])]
     if not lat:
         return {}
     return {"median_s": statistics.median(lat), "p99_s": _p99(lat), "n": float(len(lat))}
@@ -252,6 +257,12 @@ def format_report(doc: dict[str, Any]) -> str:
         lines.append(f"  info  sense to offboard running (PX4's mode-change ack included): "
                      f"median {_f(off['median_s'], 3)} s, p99 {_f(off['p99_s'], 3)} s "
                      f"({off['n']:.0f} manoeuvres from motion)")
+    seen = offboard_latency(doc["runs"], "detection_latencies_s")
+    if seen:
+        lines.append(f"  info  newest detection to first setpoint, whatever set it off (a "
+                     f"motion trigger's origin is its position): median "
+                     f"{_f(seen['median_s'], 3)} s, p99 {_f(seen['p99_s'], 3)} s "
+                     f"({seen['n']:.0f} manoeuvres)")
     lines.append("Easier than real flight here: no wind, modelled estimator error, ideal "
                  "cylinders without occlusion, a clean rendered camera (module docstring).")
     return "\n".join(lines)

@@ -75,7 +75,10 @@ Choices
   would plan from — where the vehicle will be when the obstacle reaches the horizon (or the
   retry point of a deferred plan), ``lead_s`` of flight on, plus :data:`PREPARE_SLACK_S` —
   against the obstacles known then; one plan at a time, made again when the obstacles or that
-  point have changed and the last one is done (the newest finished one is kept meanwhile).
+  point have changed (by more than :data:`PREPARE_JITTER_M` along the row or
+  :data:`PREPARE_ACROSS_JITTER_M` across it) and the last one is done (the newest finished
+  one is kept meanwhile; one still running at the trigger is waited for, up to
+  :data:`PREPARED_WAIT_S`).
   After a deferral (no path from motion yet) the preparation is for a retry
   :data:`PREPARE_DEFER_M` closer, and the retries before it are dropped (each would plan anew
   at the trigger; inside the braking point the vehicle brakes, preparation or not). At the
@@ -84,8 +87,8 @@ Choices
   within :data:`~avoidd.flight.avoidance.PREPARED_ACROSS_M` of it across the row, and the
   path still clears every obstacle known *now* (:meth:`~avoidd.flight.avoidance.
   AvoidanceExecutor._check_prepared`); otherwise it plans then, as without preparation. The
-  detour's record says which (``prepared``). A preparation still running at the trigger or
-  at the end of the run is cancelled and awaited.
+  detour's record says which (``prepared``). A preparation still running after
+  :data:`PREPARED_WAIT_S` at the trigger, or at the end of the run, is cancelled and awaited.
 * **After the detour** the next not-yet-passed item on the row (:func:`~avoidd.planning.
   coverage.next_item_on_row`, at least one acceptance diameter ahead of the rejoin point)
   becomes current, the pump goes back on and the mission resumes — straight from offboard,
@@ -190,6 +193,15 @@ PREPARE_DEFER_M = 3.0
 #: (the along-row estimate jitters by centimetres from tick to tick; without this each
 #: tick planned again, in vain when the last plan had found no path), m: a grid cell.
 PREPARE_JITTER_M = 0.25
+#: ... and it is made again when the vehicle has drifted this far across the row since, m:
+#: half of :data:`~avoidd.flight.avoidance.PREPARED_ACROSS_M`, so that a start that stands
+#: is well inside what the trigger accepts (at 1 m/s and 1 m the vehicle wanders ±0.4 m
+#: about the row line; a start made 0.42 m off it was 0.57 m from the vehicle at the
+#: trigger, and the plan made there instead was 52 ms of latency).
+PREPARE_ACROSS_JITTER_M = 0.25
+#: At the trigger a preparation still running is waited for this long, wall-clock s (a plan
+#: takes 1–45 ms in the planning process; one that is not done by then is cancelled).
+PREPARED_WAIT_S = 0.1
 #: The mission monitor's period, wall-clock seconds (50 Hz, the telemetry cap).
 MONITOR_PERIOD_S = 0.02
 #: The vehicle must stand this close to the route's take-off point to start, metres.
@@ -354,6 +366,7 @@ class _Prepared:
 
     row_index: int
     s_start: float
+    across_m: float
     obstacles: tuple[Circle, ...]
     task: asyncio.Task[Detour | None]
 
@@ -390,6 +403,11 @@ class SprayRun:
         self._planner = planner
         self._trigger: dict[str, float] = {}
         self._trigger_t: float | None = None
+        self._trigger_pose_t: float | None = None
+        # Obstacle estimates: changed on each report or update; as of the last evaluation
+        # that found none inside the horizon (what tells a trigger by motion, trigger_pose_time)
+        self._estimates_seq = 0
+        self._quiet_seq: int | None = None
         self._retry_ahead_m = math.inf
         self._just_deferred = False  # a deferral's retry not yet moved by _prepare
         self._state = RunState.PREFLIGHT
@@ -442,6 +460,15 @@ class SprayRun:
         return self._trigger_t
 
     @property
+    def trigger_pose_time(self) -> float | None:
+        """When the latest manoeuvre was decided on the vehicle's motion alone: the receipt
+        (``time.monotonic()``) of the position that brought a known obstacle inside the
+        planning horizon — the obstacle estimates were the same at the evaluation before,
+        which found nothing inside. None when an estimate had changed since (a detection may
+        have put it inside: the sensing side measures from that), or before the first."""
+        return self._trigger_pose_t
+
+    @property
     def avoiding_obstacles(self) -> tuple[int, ...]:
         """The obstacles (report order) of the manoeuvre in progress, else empty."""
         return self._avoiding
@@ -478,6 +505,7 @@ class SprayRun:
         self.metrics.obstacles.append(ObstacleTrack(north, east, width))
         log.info("run.obstacle_reported", north=north, east=east, width=width,
                  index=len(self._obstacles) - 1)
+        self._estimates_seq += 1
         self._wake.set()
 
     async def update_obstacle(self, index: int, north: float, east: float, width: float) -> None:
@@ -495,6 +523,7 @@ class SprayRun:
         track = self.metrics.obstacles[index]
         track.north, track.east, track.width_m = north, east, width
         log.info("run.obstacle_updated", north=north, east=east, width=width, index=index)
+        self._estimates_seq += 1
         self._wake.set()
 
     # -- operator commands (module docstring, "Operator commands") ----------------------------
@@ -1010,6 +1039,7 @@ class SprayRun:
         planning horizon; ``late`` when one is already inside the braking point."""
         r = self._row_ahead(s)
         if r is None:
+            self._quiet_seq = self._estimates_seq
             return None
         hits: list[int] = []
         late = False
@@ -1025,8 +1055,11 @@ class SprayRun:
                          surface_ahead_m=round(ahead, 2), warning_m=round(r.warning_m, 2),
                          horizon_m=round(r.horizon_m, 2), speed_mps=round(r.speed_mps, 2))
         if not hits:
+            self._quiet_seq = self._estimates_seq
             return None
         self._trigger_t = time.monotonic()
+        self._trigger_pose_t = (s.position_t_s if self._quiet_seq == self._estimates_seq
+                                else None)
         self._trigger = {"surface_ahead_m": round(nearest, 3), "warning_m": round(r.warning_m, 3),
                          "horizon_m": round(r.horizon_m, 3),
                          "speed_mps": round(r.speed_mps, 3)}
@@ -1062,7 +1095,8 @@ class SprayRun:
         # from, by no more than PREPARE_MOVED_M (a start further on only lengthens the
         # straight run into the detour; _check_prepared judges it at the trigger).
         if (p is not None and p.row_index == r.row_index and p.obstacles == obstacles
-                and p.s_start - PREPARE_MOVED_M <= s_start <= p.s_start + PREPARE_JITTER_M):
+                and p.s_start - PREPARE_MOVED_M <= s_start <= p.s_start + PREPARE_JITTER_M
+                and abs(r.across_m - p.across_m) <= PREPARE_ACROSS_JITTER_M):
             return
         row = self._route.rows[r.row_index]
         dn, de = row.direction
@@ -1073,7 +1107,7 @@ class SprayRun:
                  trigger_m=round(trigger_m, 2), obstacles=len(obstacles))
         task = asyncio.create_task(executor.prepare(start, r.row_index, obstacles),
                                    name="run:prepare")
-        self._prepared = _Prepared(r.row_index, s_start, obstacles, task)
+        self._prepared = _Prepared(r.row_index, s_start, r.across_m, obstacles, task)
         if deferred:
             self._retry_ahead_m, self._just_deferred = trigger_m, False
 
@@ -1090,12 +1124,17 @@ class SprayRun:
             self._ready = (p.row_index, detour)
 
     async def _take_prepared(self, row_index: int) -> Detour | None:
-        """The prepared detour for ``row_index`` if one is ready (never waits for one); a
-        preparation still running is cancelled and awaited."""
+        """The prepared detour for ``row_index``: a preparation for it still running is
+        awaited up to :data:`PREPARED_WAIT_S` (its plan is already running in the planner,
+        which a cancel does not stop: a plan made now would queue behind it), then cancelled;
+        then the newest finished one, if any."""
         p, self._prepared = self._prepared, None
         if p is not None and not p.task.done():
-            p.task.cancel()
-            await asyncio.wait({p.task})
+            if p.row_index == row_index:
+                await asyncio.wait({p.task}, timeout=PREPARED_WAIT_S)
+            if not p.task.done():
+                p.task.cancel()
+                await asyncio.wait({p.task})
         self._keep_ready(p)
         ready, self._ready = self._ready, None
         return ready[1] if ready is not None and ready[0] == row_index else None
