@@ -398,6 +398,30 @@ class TestWidth:
         assert widths[n + 4] == VEHICLE.tracker.radar_only_width_m  # 9 of 35: a quarter
         assert widths[-1] == VEHICLE.tracker.radar_only_width_m
 
+    def test_a_one_sided_outline_is_no_width(self) -> None:
+        """A pole passed close by fills the view: the outline in the radar's band is one of
+        its sides and carries the contour search's stand-in width. Such fused detections
+        neither size the track (largest of the measured widths) nor count towards the
+        step down from the radar-only stand-in."""
+        n = VEHICLE.tracker.fused_width_n
+        tr = tracker()
+        pole = (0.0, -15.0)
+        widths = []
+        for i in range(n + 20):
+            pose = flying_west(i / FPS)
+            one_sided = i % 3 == 0  # a third of them, the stand-in's 1.25 m
+            d = detect(pose, pole, 0.3, source="fused",
+                       measured_width=1.25 if one_sided else 0.3)
+            assert d is not None
+            tr.add(replace(d, one_sided=one_sided), pose)
+            widths.append(tr.tracks[0].width_m)
+        (track,) = tr.tracks
+        assert track.fused_hits == n + 20
+        # n measured ones are in after 1.5 n detections (two of every three)
+        assert widths[math.ceil(1.5 * n) - 3] == VEHICLE.tracker.radar_only_width_m
+        assert widths[-1] == pytest.approx(0.3)
+        assert track.width_source == "camera"
+
     def test_a_wide_radar_only_detection_is_not_a_crown(self) -> None:
         """Only a contour can be wide: the flag on a radar-only detection changes nothing."""
         tr = tracker(fused_width_n=2)

@@ -226,6 +226,30 @@ class TestContourOnRenderedFrames:
                              camera=renderer.camera, params=PARAMS)
         assert o.width_m >= pole.diameter_m
 
+    @pytest.mark.parametrize(("distance", "altitude", "bearing_deg"),
+                             [(3.5, 1.0, 10.0), (4.0, 2.0, 20.0), (4.0, 3.0, 10.0)])
+    def test_near_pole_seen_from_one_side_says_so(self, distance: float, altitude: float,
+                                                 bearing_deg: float) -> None:
+        """Nearer than about 4 m, off the axis, the outline in the radar's band is one side of
+        the pole: fused, at the stand-in width, and ``one_sided`` (the tracker does not size
+        the pole by it)."""
+        pose = Pose(0.0, 0.0, -altitude, yaw_rad=WEST)
+        radar = sensor_position_ned(pose, MOUNT.radar_translation_m)
+        heading = pose.yaw_rad + math.radians(bearing_deg)
+        reach = distance + 0.15
+        scene = pole_scene(radar[0] + reach * math.cos(heading),
+                           radar[1] + reach * math.sin(heading))
+        pole = scene.obstacles[0]
+        assert isinstance(pole, Pole)
+        renderer = CameraRenderer(scene, VEHICLE.camera, MOUNT, width=W, height=H, seed=1)
+        range_m, azimuth = radar_target(pose, pole)
+        o = extract_obstacle(renderer.render(pose), range_m, azimuth, extrinsics=EXT,
+                             camera=renderer.camera, params=PARAMS)
+        assert o.source == "fused"
+        assert o.one_sided
+        assert o.width_m == pytest.approx(
+            PARAMS.fallback_width_m + 2 * PARAMS.lateral_error_m(range_m))
+
     def test_tree_found_wider_than_its_trunk(self) -> None:
         """A tree 6 m ahead at 2 m (trunk to 2 m under a 1.5 m canopy): a fused obstacle at
         least as wide as the trunk, never wider than the canopy by more than a few pixels."""
@@ -273,6 +297,7 @@ class TestContourOnRenderedFrames:
                              camera=renderer.camera, params=PARAMS)
         assert o.source == "fused"
         assert not o.wide
+        assert not o.one_sided
         assert o.width_m == pytest.approx(0.3, abs=0.08)
 
 class TestFrameClock:

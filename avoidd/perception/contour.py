@@ -624,7 +624,8 @@ def _extract(image_bgr: Image, range_m: float, azimuth_rad: float, extrinsics: E
                         position_m=(float(position[0]), float(position[1]), float(position[2])),
                         width_m=width_m, height_m=height_m, bbox_px=match.bbox_px,
                         source="fused", area_px=match.area_px, clipped=match.clipped,
-                        wide=match.wide_rows >= p.min_height_px)
+                        wide=match.wide_rows >= p.min_height_px,
+                        one_sided=not match.two_sided_rows)
     return Extraction(obstacle, match, window)
 
 

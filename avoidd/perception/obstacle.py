@@ -42,6 +42,10 @@ class Obstacle:
       outline height of rows that run out of it (:func:`avoidd.perception.contour.extract`):
       a tree's crown on its trunk. ``width_m`` is then the narrow part's; the obstacle is wider
       than the camera measured (:mod:`avoidd.perception.tracker`, "Width").
+    * ``one_sided``: ``"fused"``, but no row of the outline shows both of its sides (a pole
+      filling the view nearer than about 4 m is two separate outlines, and the one in the
+      radar's band is one side): ``width_m`` is then the fallback's stand-in, not a
+      measurement, and the tracker does not size the obstacle by it.
     """
 
     t: float
@@ -55,6 +59,7 @@ class Obstacle:
     area_px: int = 0
     clipped: bool = False
     wide: bool = False
+    one_sided: bool = False
 
     @property
     def centre_m(self) -> tuple[float, float, float]:
@@ -71,5 +76,5 @@ class Obstacle:
             "height_m": self.height_m,
             "bbox_px": list(self.bbox_px) if self.bbox_px is not None else None,
             "source": self.source, "area_px": self.area_px, "clipped": self.clipped,
-            "wide": self.wide,
+            "wide": self.wide, "one_sided": self.one_sided,
         }

@@ -59,9 +59,15 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   nearest ones). It converges on the true centre as the detections' errors average out.
 * **Width**: an obstacle the camera has not measured (``source == "radar_only"``: camera
   silent, no contour) is ``tracker.radar_only_width_m`` wide (1 m, the contour search's own
-  fallback). From the ``fused_width_n``-th fused detection on, the width is the largest of
-  the fused widths of the last :data:`MAX_SAMPLES` fused detections (:data:`WIDTH_QUANTILE`
-  = 1): the paper's widths are underestimates (Table 4: up to 27.3 % short), a clipped
+  fallback). From the ``fused_width_n``-th measured fused detection on, the width is the
+  largest of the widths of the last :data:`MAX_SAMPLES` of them (:data:`WIDTH_QUANTILE`
+  = 1). A one-sided outline (:attr:`~avoidd.perception.obstacle.Obstacle.one_sided`: a pole
+  nearer than about 4 m fills the view and its sides are separate outlines) is a fused hit
+  but no measurement: its width is the contour search's stand-in (1 m plus twice the radar's
+  lateral error: 1.24–1.28 m for the rendered 0.3 m pole at 3.5–4 m from 1–3 m up, at some
+  bearings), and with those in the largest, poles were sized 1.3–1.8 m late in four of nine
+  Scenario A runs of a full bench (each a replan mid-detour). The largest, because the
+  paper's widths are underestimates (Table 4: up to 27.3 % short), a clipped
   contour is a lower bound, and a tree's contour is its 0.3 m trunk on most frames and its
   1.5 m crown on the few where the crown is in the window. Lower quantiles were tried in the
   closed loop and rejected: the upper quartile made a crown 0.78 m, the upper decile made the
@@ -230,6 +236,7 @@ class _TrackState:
     hit_times: deque[float] = field(default_factory=deque)
     hits: int = 0
     fused_hits: int = 0
+    measured_hits: int = 0  # fused with a measured width (not one-sided)
     fused_widths: deque[float] = field(default_factory=lambda: deque(maxlen=MAX_SAMPLES))
     height_m: float = 0.0
     last_t: float = -math.inf
@@ -244,7 +251,7 @@ class _TrackState:
 
     def width(self, fused_width_n: int) -> tuple[float, WidthSource]:
         measured = _upper_quantile(self.fused_widths, WIDTH_QUANTILE)
-        if self.fused_hits >= fused_width_n and not self.wide:
+        if self.measured_hits >= fused_width_n and not self.wide:
             return measured, "camera"
         return max(self.radar_only_width_m, measured), "radar_only"
 
@@ -365,7 +372,7 @@ class Tracker:
             self._next_id += 1
             self._tracks.append(track)
         self._hit(track, sample, t, fused, obstacle.width_m, obstacle.height_m,
-                  wide=obstacle.wide)
+                  wide=obstacle.wide, measured=not obstacle.one_sided)
         self.last_track_id = track.id
         events.extend(self._report(track, t))
         return events
@@ -409,7 +416,8 @@ class Tracker:
         return best
 
     def _hit(self, track: _TrackState, sample: _Sample, t: float, fused: bool,
-             width_m: float, height_m: float, *, wide: bool = False) -> None:
+             width_m: float, height_m: float, *, wide: bool = False,
+             measured: bool = True) -> None:
         track.samples.append(sample)
         track.hit_times.append(t)
         while len(track.hit_times) > self.config.confirm_n:
@@ -417,7 +425,9 @@ class Tracker:
         track.hits += 1
         if fused:
             track.fused_hits += 1
-            track.fused_widths.append(width_m)
+            if measured:
+                track.measured_hits += 1
+                track.fused_widths.append(width_m)
             track.wide_hits += wide
             track.wide = track.wide or (
                 track.fused_hits >= self.config.fused_width_n
