@@ -52,9 +52,13 @@ class TestDetourRecord:
         assert rec.flown_length_m == pytest.approx(
             math.dist((0, 0), (0.3, 5)) + math.dist((0.3, 5), (1, 10.4))
             + math.dist((1, 10.4), (5, 10)))
+        assert rec.max_offset_at_ne == (1.0, 10.4)
         doc = rec.as_dict()
         assert doc["max_offset_m"] == pytest.approx(0.4)
-        assert DetourRecord(0, (0.0, 0.0), []).as_dict()["max_offset_m"] is None
+        assert doc["max_offset_at_ne"] == [1.0, 10.4]
+        empty = DetourRecord(0, (0.0, 0.0), []).as_dict()
+        assert empty["max_offset_m"] is None
+        assert empty["max_offset_at_ne"] is None
 
     def test_offset_behind_the_start_is_measured_across_the_first_leg(self) -> None:
         """A detour from motion starts where the vehicle will be: samples behind the start

@@ -264,13 +264,22 @@ class DetourRecord:
         samples of a detour from motion can lie behind its start on the line the vehicle came
         along (the plan starts where the vehicle *will* be), and that is lag along the track,
         not an offset from it."""
+        return self._max_offset()[0]
+
+    @property
+    def max_offset_at_ne(self) -> NE | None:
+        """The flown sample :attr:`max_offset_m` was measured at (None without one)."""
+        return self._max_offset()[1]
+
+    def _max_offset(self) -> tuple[float, NE | None]:
         plans = [_approach(p) for p in (*self.earlier_plans, self.planned_ne) if len(p) >= 2]
         if not plans or not self.flown_ne:
-            return math.nan
-        return max(min(_distance_to_polyline(p, plan) for plan in plans)
-                   for p in self.flown_ne)
+            return math.nan, None
+        return max(((min(_distance_to_polyline(p, plan) for plan in plans), p)
+                    for p in self.flown_ne), key=lambda x: x[0])
 
     def as_dict(self) -> dict[str, object]:
+        offset, at = self._max_offset()
         return {
             "row": self.row_index, "start": self.start, "outcome": self.outcome,
             "reason": self.reason,
@@ -279,7 +288,7 @@ class DetourRecord:
             "planned_length_m": _num(self.planned_length_m),
             "planned_min_clearance_m": _num(self.planned_min_clearance_m),
             "flown_length_m": _num(self.flown_length_m),
-            "max_offset_m": _num(self.max_offset_m),
+            "max_offset_m": _num(offset), "max_offset_at_ne": None if at is None else list(at),
             "duration_s": round(self.duration_s, 3), "plan_time_s": round(self.plan_time_s, 4),
             "rejoin_ne": None if self.rejoin_ne is None else list(self.rejoin_ne),
             "trigger": self.trigger,
