@@ -247,7 +247,8 @@ class TestProgressAndMission:
     async def test_a_preparation_running_at_the_trigger_is_awaited(self) -> None:
         """Its plan is already in the planning process (a cancel would not stop it), so the
         trigger waits for it up to PREPARED_WAIT_S; one for another row, or still running
-        after that, is cancelled and no prepared detour is taken."""
+        after that, or any when the vehicle must brake first, is cancelled and no prepared
+        detour is taken."""
         cfg = vehicle_cfg()
         route = route_of(small_field(), cfg)
         run = SprayRun(None, route, cfg)  # type: ignore[arg-type]  # no flight: the policy
@@ -263,13 +264,16 @@ class TestProgressAndMission:
             return task
 
         running(0, PREPARED_WAIT_S / 5)
-        assert await run._take_prepared(0) is ready
+        assert await run._take_prepared(0, wait=True) is ready
         late = running(0, 10 * PREPARED_WAIT_S)
-        assert await run._take_prepared(0) is None
+        assert await run._take_prepared(0, wait=True) is None
         assert late.cancelled()
         other = running(1, 0.0)
-        assert await run._take_prepared(0) is None
+        assert await run._take_prepared(0, wait=True) is None
         assert other.cancelled()
+        braking = running(0, PREPARED_WAIT_S / 5)  # inside the braking point: no wait
+        assert await run._take_prepared(0, wait=False) is None
+        assert braking.cancelled()
         assert run._prepared is None
 
 

@@ -809,7 +809,7 @@ class SprayRun:
         try:
             return await self._monitor_mission()
         finally:
-            await self._take_prepared(-1)  # a preparation still running is not needed now
+            await self._take_prepared(-1, wait=False)  # a preparation still running: not needed
 
     async def _monitor_mission(self) -> str:
         plan = self._plan
@@ -1123,14 +1123,15 @@ class SprayRun:
         elif (detour := p.task.result()) is not None:
             self._ready = (p.row_index, detour)
 
-    async def _take_prepared(self, row_index: int) -> Detour | None:
-        """The prepared detour for ``row_index``: a preparation for it still running is
-        awaited up to :data:`PREPARED_WAIT_S` (its plan is already running in the planner,
-        which a cancel does not stop: a plan made now would queue behind it), then cancelled;
-        then the newest finished one, if any."""
+    async def _take_prepared(self, row_index: int, *, wait: bool) -> Detour | None:
+        """The prepared detour for ``row_index``: with ``wait`` (a detour from motion), a
+        preparation for it still running is awaited up to :data:`PREPARED_WAIT_S` (its plan is
+        already running in the planner, which a cancel does not stop: a plan made now would
+        queue behind it); one still running then is cancelled; then the newest finished one,
+        if any. Without ``wait`` (the vehicle brakes first) nothing delays the stop."""
         p, self._prepared = self._prepared, None
         if p is not None and not p.task.done():
-            if p.row_index == row_index:
+            if wait and p.row_index == row_index:
                 await asyncio.wait({p.task}, timeout=PREPARED_WAIT_S)
             if not p.task.done():
                 p.task.cancel()
@@ -1157,7 +1158,7 @@ class SprayRun:
                 self._on_avoid_start(self._avoiding, start)
             self._enter(RunState.AVOIDING, row=row_index, obstacles=hits, start=start)
 
-        prepared = await self._take_prepared(row_index)
+        prepared = await self._take_prepared(row_index, wait=not late)
         executor = self._executor()
         row = self._route.rows[row_index]
         items = self._route.items_on_row(row_index)
