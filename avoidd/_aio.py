@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import sys
 from collections import deque
 from collections.abc import Awaitable, Callable, Coroutine
 from typing import Any, Generic, TypeVar
@@ -12,6 +13,20 @@ import structlog
 log = structlog.get_logger()
 
 T = TypeVar("T")
+
+#: The interpreter's thread switch interval in the flight processes, seconds (CPython's
+#: default is 5 ms). A thread that wants the interpreter lock waits up to this long for a
+#: busy one to drop it, and the event loop is such a thread each time it wakes from select:
+#: beside one busy Python thread (the fusion loop's bookkeeping) a 2 ms plan in the planning
+#: process came back after 14 ms (median of 30, this machine) at 5 ms, after 5.7 ms at 1 ms.
+FLIGHT_SWITCH_INTERVAL_S = 0.001
+
+
+def use_flight_switch_interval() -> None:
+    """Set :data:`FLIGHT_SWITCH_INTERVAL_S` for this process (``avoidd run``, ``serve``, the
+    simulated runs): the loop that streams setpoints and takes decisions answers sooner, for
+    a few more lock hand-offs a second."""
+    sys.setswitchinterval(FLIGHT_SWITCH_INTERVAL_S)
 
 
 async def wait_for(aw: Awaitable[T], timeout: float | None) -> T:

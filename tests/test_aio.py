@@ -79,3 +79,22 @@ async def test_timeout_cancels_the_inner_task() -> None:
         await wait_for(slow(), 0.05)
     await asyncio.wait_for(cancelled.wait(), 1.0)
     assert started.is_set()
+
+
+def test_flight_processes_switch_threads_every_millisecond() -> None:
+    """``avoidd run`` (and the simulated runs, the brake test) run their loop in an interpreter
+    that hands the lock over every FLIGHT_SWITCH_INTERVAL_S, not CPython's 5 ms."""
+    import sys
+
+    from avoidd._aio import FLIGHT_SWITCH_INTERVAL_S
+    from avoidd.cli.run import run_cancellable
+
+    async def inside() -> float:
+        return sys.getswitchinterval()
+
+    before = sys.getswitchinterval()
+    try:
+        assert run_cancellable(inside()) == pytest.approx(FLIGHT_SWITCH_INTERVAL_S)
+    finally:
+        sys.setswitchinterval(before)
+    assert FLIGHT_SWITCH_INTERVAL_S < 0.005

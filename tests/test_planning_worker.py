@@ -91,3 +91,19 @@ async def test_closing_twice_and_planning_unstarted() -> None:
     assert worker.in_process
     await worker.aclose()
     await worker.aclose()
+
+
+@pytest.mark.asyncio
+async def test_a_cancelled_plan_is_dropped_and_the_next_gets_its_own() -> None:
+    """A preparation overtaken by the trigger is cancelled here; its reply, when it comes, is
+    dropped, and the next plan gets its own detour, not that one."""
+    import asyncio
+
+    async with PlanningWorker() as worker:
+        first = asyncio.ensure_future(worker.plan((0.0, -5.0), ROW, POLE, **ARGS))
+        await asyncio.sleep(0)
+        first.cancel()
+        got = await worker.plan((0.0, -12.0), ROW, POLE, **ARGS)
+        assert first.cancelled()
+        assert worker.in_process
+    same(got, plan_detour((0.0, -12.0), ROW, POLE, **ARGS))

@@ -34,6 +34,7 @@ from typing import Any, TypeVar
 
 import structlog
 
+from avoidd._aio import use_flight_switch_interval
 from avoidd.config import FieldConfig, VehicleConfig, load_field, load_vehicle
 from avoidd.errors import AvoiddError, CameraError, ConfigError, CoverageError, SensorError
 from avoidd.flight.metrics import write_json_atomic
@@ -123,7 +124,10 @@ def _load(args: argparse.Namespace) -> tuple[VehicleConfig, FieldConfig] | None:
 
 
 def run_cancellable(main: Coroutine[Any, Any, T]) -> T:
-    """``asyncio.run(main)`` with SIGTERM and SIGINT cancelling it (the run then holds)."""
+    """``asyncio.run(main)`` with SIGTERM and SIGINT cancelling it (the run then holds), in an
+    interpreter switching threads every :data:`~avoidd._aio.FLIGHT_SWITCH_INTERVAL_S`."""
+    use_flight_switch_interval()
+
     async def wrapper() -> T:
         task = asyncio.create_task(main, name="avoidd:main")
         loop = asyncio.get_running_loop()

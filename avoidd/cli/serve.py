@@ -30,7 +30,7 @@ from typing import Any
 
 import structlog
 
-from avoidd._aio import TaskOwner
+from avoidd._aio import TaskOwner, use_flight_switch_interval
 from avoidd.config import ConfigDir, load_config_dir
 from avoidd.control.server import ControlServer
 from avoidd.daemon import Daemon, Notify
@@ -64,6 +64,7 @@ def _serve(args: argparse.Namespace) -> int:
         print(f"avoidd serve: invalid configuration in {args.config_dir}:\n{err}",
               file=sys.stderr)
         return 2
+    use_flight_switch_interval()
     try:
         return asyncio.run(serve(configs, permitted_gids=permitted_gids))
     except AvoiddError as err:

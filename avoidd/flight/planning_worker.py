@@ -24,6 +24,18 @@ before, for the rest of its life: slower, never absent. A worker never started p
 threads too (the executor's default when the run has none). A plan's own errors (``NoPathError``,
 ``ValueError``) come back as they are raised (:class:`~avoidd.errors.NoPathError` pickles).
 
+**One pipe, read by the event loop.** Requests go down a ``multiprocessing`` pipe from the
+event loop's own thread and replies are read by the loop (``add_reader`` on the pipe): no
+thread of this process stands between the loop and the worker. A ``ProcessPoolExecutor``, as
+the first version used, hands each call and each result through two threads of its own
+(the queue's feeder and the pool's manager), and each of them waits for the interpreter lock.
+A plan the worker makes in 2 ms, median of 30 on this machine: through the pool 3.5 ms alone
+and 27.5 ms beside one busy Python thread (the fusion loop's bookkeeping; in a 6 m/s
+closed-loop flight a 5 ms plan at the trigger took 47 ms, all of it latency); through the
+pipe 14 ms beside that thread, 5.7 ms with the flight processes' 1 ms switch interval
+(:data:`avoidd._aio.FLIGHT_SWITCH_INTERVAL_S`: the loop itself waits for the lock each time
+it wakes).
+
 **Cancellation.** A cancelled :meth:`plan` (a preparation overtaken by the trigger) returns at
 once; the worker finishes that plan (milliseconds) and its result is dropped.
 """
@@ -31,10 +43,10 @@ once; the worker finishes that plan (milliseconds) and its result is dropped.
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import multiprocessing
 import signal
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from typing import TYPE_CHECKING, Any
 
 import structlog
@@ -44,6 +56,8 @@ from avoidd.planning.detour import plan_detour
 from avoidd.planning.raster import Circle
 
 if TYPE_CHECKING:
+    from multiprocessing.connection import Connection
+    from multiprocessing.process import BaseProcess
     from types import TracebackType
 
     from avoidd.planning.detour import Detour
@@ -56,16 +70,8 @@ START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 5.0
 
 
-def _ignore_interrupts() -> None:
-    """In the worker: Ctrl-C in a terminal reaches the whole process group, and the daemon
-    stops the worker itself (a traceback from the worker would only hide the daemon's log)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _kill(pool: ProcessPoolExecutor) -> None:
-    # The standard library has no public way to end a pool's processes before 3.14.
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        process.kill()
+class WorkerLostError(RuntimeError):
+    """The planning process is gone (killed, crashed, closed): plan in a thread instead."""
 
 
 def _warm_up() -> None:
@@ -75,17 +81,49 @@ def _warm_up() -> None:
                 extent_m=(30.0, 20.0), inflation_m=3.0)
 
 
+def _serve(conn: Connection) -> None:
+    """The worker process: ``(id, request)`` in, ``(id, ok, result or error)`` out, until
+    ``None`` or the end of the pipe. Ctrl-C in a terminal reaches the whole process group;
+    the daemon stops the worker itself (a traceback from here would only hide its log)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    while True:
+        try:
+            message = conn.recv()
+        except EOFError:
+            return
+        if message is None:
+            return
+        ident, request = message
+        try:
+            if request is None:
+                _warm_up()
+                reply: tuple[int, bool, Any] = (ident, True, None)
+            else:
+                position_ne, row, obstacles, kwargs = request
+                reply = (ident, True, plan_detour(position_ne, row, obstacles, **kwargs))
+        except Exception as err:  # the planner's own errors go back as raised
+            reply = (ident, False, err)
+        try:
+            conn.send(reply)
+        except (TypeError, AttributeError, ValueError) as err:  # an error that does not pickle
+            conn.send((ident, False, RuntimeError(f"{reply[2]!r} (unpicklable: {err})")))
+
+
 class PlanningWorker:
     """One planning process for a run (module docstring); ``async with`` starts and stops it."""
 
     def __init__(self) -> None:
-        self._pool: ProcessPoolExecutor | None = None
+        self._process: BaseProcess | None = None
+        self._conn: Connection | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._pending: dict[int, asyncio.Future[Any]] = {}
+        self._ids = itertools.count()
         self._failed = False
 
     @property
     def in_process(self) -> bool:
         """Whether plans run in the worker process (False: in a thread, after a failure)."""
-        return self._pool is not None and not self._failed
+        return self._process is not None and not self._failed
 
     async def __aenter__(self) -> PlanningWorker:
         await self.start()
@@ -97,62 +135,109 @@ class PlanningWorker:
 
     async def start(self) -> None:
         """Start the process and plan one small detour in it; on failure plan in threads."""
-        if self._pool is not None:
+        if self._process is not None:
             return
-        loop = asyncio.get_running_loop()
-        self._pool = ProcessPoolExecutor(max_workers=1,
-                                         mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_ignore_interrupts)
+        ctx = multiprocessing.get_context("spawn")
+        conn, child = ctx.Pipe()
+        process = ctx.Process(target=_serve, args=(child,), name="avoidd-planner", daemon=True)
+        self._process, self._conn = process, conn
+        self._loop = asyncio.get_running_loop()
         try:
-            await asyncio.wait_for(loop.run_in_executor(self._pool, _warm_up), START_TIMEOUT_S)
-        except (BrokenProcessPool, OSError, TimeoutError) as err:
+            await asyncio.to_thread(process.start)  # a new interpreter: not on the loop
+            child.close()
+            self._loop.add_reader(conn.fileno(), self._readable)
+            await asyncio.wait_for(self._request(None), START_TIMEOUT_S)
+        except (WorkerLostError, OSError, TimeoutError) as err:
             self._fail(err, "starting")
             return
-        log.info("planning.worker_started", pid=self._pid())
+        log.info("planning.worker_started", pid=process.pid)
 
     async def plan(self, position_ne: tuple[float, float], row: Row,
                    obstacles: list[Circle], **kwargs: Any) -> Detour:
         """:func:`~avoidd.planning.detour.plan_detour` with these arguments, in the worker
         (or a thread after a failure); its errors raised here."""
         if self.in_process:
-            assert self._pool is not None
-            loop = asyncio.get_running_loop()
             try:
-                return await loop.run_in_executor(self._pool, _plan, position_ne, row,
-                                                  obstacles, kwargs)
-            except BrokenProcessPool as err:
-                self._fail(err, "planning")
+                detour: Detour = await self._request((position_ne, row, obstacles, kwargs))
+            except WorkerLostError:
+                pass  # said by _fail; planned here instead
+            else:
+                return detour
         return await asyncio.to_thread(plan_detour, position_ne, row, obstacles, **kwargs)
 
     async def aclose(self) -> None:
         """Stop the worker: the plan it is running may finish (for at most
         :data:`STOP_TIMEOUT_S`), queued ones are dropped; then it is killed."""
-        pool, self._pool = self._pool, None
-        if pool is None:
+        process, self._process = self._process, None
+        if process is None:
             return
+        self._detach(WorkerLostError("the planning process was closed"), stop=True)
+        if process.pid is None:  # never started
+            return
+        await asyncio.to_thread(process.join, STOP_TIMEOUT_S)
+        if process.is_alive():
+            process.kill()
+            await asyncio.to_thread(process.join, STOP_TIMEOUT_S)
+
+    def _request(self, request: object) -> asyncio.Future[Any]:
+        """Send one request; the future is settled by :meth:`_readable` (or :meth:`_fail`)."""
+        assert self._conn is not None
+        assert self._loop is not None
+        future = self._loop.create_future()
+        ident = next(self._ids)
+        self._pending[ident] = future
         try:
-            await asyncio.wait_for(
-                asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True),
-                STOP_TIMEOUT_S)
-        except TimeoutError:
-            _kill(pool)
+            # A few kB into a pipe that holds 64: written at once, from the loop's thread.
+            self._conn.send((ident, request))
+        except OSError as err:
+            self._fail(err, "planning")
+        return future
+
+    def _readable(self) -> None:
+        """The loop's reader: every reply waiting in the pipe settles its future (one that
+        was cancelled meanwhile is dropped); the end of the pipe is the worker's death."""
+        conn = self._conn
+        try:
+            while conn is not None and conn.poll():
+                ident, ok, value = conn.recv()
+                future = self._pending.pop(ident, None)
+                if future is None or future.done():
+                    continue
+                if ok:
+                    future.set_result(value)
+                else:
+                    future.set_exception(value)
+        except (EOFError, OSError) as err:
+            self._fail(err, "planning")
 
     def _fail(self, err: BaseException, doing: str) -> None:
+        if self._failed:
+            return
         self._failed = True
         log.error("planning.worker_failed", doing=doing, error=repr(err),
                   action="planning in a thread for the rest of the run")
-        if self._pool is not None:  # a stuck worker is not left running beside the threads
-            _kill(self._pool)
-            self._pool.shutdown(wait=False, cancel_futures=True)
+        self._detach(WorkerLostError(repr(err)), stop=False)
+        if self._process is not None and self._process.pid is not None:
+            self._process.kill()  # a stuck worker is not left running beside the threads
+
+    def _detach(self, err: WorkerLostError, *, stop: bool) -> None:
+        """Stop reading the pipe (asking the worker to end first, with ``stop``), close it and
+        settle what is still pending with ``err`` (the callers plan in threads)."""
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            if self._loop is not None:
+                self._loop.remove_reader(conn.fileno())
+            if stop:
+                with contextlib.suppress(OSError):  # gone already
+                    conn.send(None)
+            conn.close()
+        pending, self._pending = self._pending, {}
+        for future in pending.values():
+            if not future.done():
+                future.set_exception(err)
 
     def _pid(self) -> int | None:
-        processes = getattr(self._pool, "_processes", None) or {}
-        return next(iter(processes), None)
+        return None if self._process is None else self._process.pid
 
 
-def _plan(position_ne: tuple[float, float], row: Row, obstacles: list[Circle],
-          kwargs: dict[str, Any]) -> Detour:
-    return plan_detour(position_ne, row, obstacles, **kwargs)
-
-
-__all__ = ["START_TIMEOUT_S", "STOP_TIMEOUT_S", "PlanningWorker"]
+__all__ = ["START_TIMEOUT_S", "STOP_TIMEOUT_S", "PlanningWorker", "WorkerLostError"]
