@@ -12,7 +12,8 @@ from hypothesis import strategies as st
 
 from avoidd.errors import NoPathError
 from avoidd.planning import Circle, Row, inflation_m
-from avoidd.planning.detour import detour_conflict, plan_detour, warning_distance_m
+from avoidd.planning.detour import _free_leg, detour_conflict, plan_detour, warning_distance_m
+from avoidd.planning.raster import GridFrame
 from avoidd.planning.trajectory import remainder
 
 INFLATE = inflation_m(1.2, 1.0)  # the paper's 1.2 m wheelbase, 1 m margin: 1.6 m
@@ -94,6 +95,21 @@ class TestPlanDetour:
         fine = np.concatenate([np.linspace(a, b, 200) for a, b in itertools.pairwise(seg)])
         assert min(math.dist(p, (beside.x, beside.y)) - beside.radius_m
                    for p in fine) > INFLATE
+
+    def test_a_leg_beyond_the_grid_is_checked_against_field_and_zones(self) -> None:
+        """Past the grid's edge a leg is measured geometrically: it must keep a cell's width
+        inside the field and the inflation from an exclusion zone, at every point."""
+        frame = GridFrame(0.0, 0.0, 0.25, 20, 20)  # 5 m × 5 m; the leg runs on to 12 m
+        blocked = np.zeros((20, 20), dtype=np.bool_)
+        a, b = (2.0, 2.0), (12.0, 2.0)
+        field = [(-1.0, -1.0), (-1.0, 6.0), (20.0, 6.0), (20.0, -1.0)]
+        assert _free_leg(frame, blocked, a, b, [], 1.0, field, [])
+        short = [(-1.0, -1.0), (-1.0, 6.0), (11.9, 6.0), (11.9, -1.0)]  # b a cell from its edge
+        assert not _free_leg(frame, blocked, a, b, [], 1.0, short, [])
+        zone = [(9.0, 3.5), (10.0, 3.5), (10.0, 4.5)]  # 1.5 m aside of the leg's far part
+        assert _free_leg(frame, blocked, a, b, [], 1.0, field, [zone])
+        assert not _free_leg(frame, blocked, a, b, [], 2.0, field, [zone])
+        assert not _free_leg(frame, blocked, a, b, [Circle(10.0, 3.0, 0.2)], 1.0, field, [])
 
     def test_gentle_rejoin_kept_steep_when_the_row_ends(self) -> None:
         """No room down the row for a gentle leg (the row ends just past the obstacle): the

@@ -357,23 +357,31 @@ def _free_leg(frame: GridFrame, blocked: npt.NDArray[np.bool_], a: NE, b: NE,
     cell's width inside the field (the grid's own rule, :func:`_eroded`)."""
     n = max(1, math.ceil(math.dist(a, b) / (frame.resolution_m / 4)))
     res = frame.resolution_m
-    field_poly = None if field_ne is None else Polygon(tuple(field_ne))
-    zones = [Polygon(tuple(z)) for z in zones_ne]
-    for k in range(n + 1):
-        x, y = a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n
-        cell = frame.cell_of(x, y)
+    k = np.arange(n + 1, dtype=np.float64)
+    xs, ys = a[0] + (b[0] - a[0]) * k / n, a[1] + (b[1] - a[1]) * k / n
+    beyond = np.zeros(n + 1, dtype=np.bool_)
+    for i in range(n + 1):
+        cell = frame.cell_of(float(xs[i]), float(ys[i]))
         # The grid's outer ring counts as outside: _eroded blocks it for want of neighbours.
         if 0 < cell[0] < frame.rows - 1 and 0 < cell[1] < frame.cols - 1:
             if blocked[cell]:
                 return False
-            continue
-        if obstacles and clearance_m(obstacles, x, y) <= inflation_m:
-            return False
-        if any(distance_to(z, x, y) <= inflation_m for z in zones):
-            return False
-        if field_poly is not None and any(
-                distance_to(field_poly, x + dx, y + dy) > 0.0
-                for dx in (-res, 0.0, res) for dy in (-res, 0.0, res)):
+        else:
+            beyond[i] = True
+    if not beyond.any():
+        return True
+    # The points beyond the grid, measured at once (one scalar call each cost 60 ms a plan).
+    bx, by = xs[beyond], ys[beyond]
+    if obstacles and bool((clearance_m(obstacles, bx, by) <= inflation_m).any()):
+        return False
+    if any(bool((distance_to(Polygon(tuple(z)), bx, by) <= inflation_m).any())
+           for z in zones_ne):
+        return False
+    if field_ne is not None:
+        step = np.array([-res, 0.0, res])
+        # each point and its eight neighbours a cell away: (points, 3, 3)
+        gx, gy = bx[:, None, None] + step[None, :, None], by[:, None, None] + step[None, None, :]
+        if bool((distance_to(Polygon(tuple(field_ne)), gx, gy) > 0.0).any()):
             return False
     return True
 
