@@ -115,7 +115,7 @@ RESPONSE_S = 1.0
 #: The limit is the tracking allowance (defined below): a trim learnt against an offset that
 #: then vanishes (an EKF reset) moves the vehicle off the path by at most what the planning
 #: inflation already keeps for tracking, never into the safety radius.
-TRIM_GAIN_PER_M = 0.15
+TRIM_GAIN_PER_M = 0.3  # trajectory's docstring, "Cross-track trim": how it was chosen
 TRIM_LIMIT_M = 0.5
 #: The tracker's cross-track and over-speed feedback (trajectory.PathTracker): gain per
 #: second, damping, clamp (m/s) and over-speed gain. Our choice, tried on the pure simulator

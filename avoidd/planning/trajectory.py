@@ -48,9 +48,14 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   — clamped to ``trim_limit_m``, and shifts the position setpoint by −trim across the path
   (the part of the trim along the tangent is left out: it would only change the speed). The
   estimate is a world-frame vector because the bias is: it carries through corners and into a
-  replanned path (``trim_ne``). Our choice: 0.15 /m (at 3 m/s an integral gain of 0.45 /s
-  against PX4's MPC_XY_P 0.95 /s, damping 0.7; at 1 m/s overdamped); the flight layer limits
-  it to its tracking allowance (0.5 m, :data:`avoidd.flight.avoidance.TRIM_LIMIT_M`).
+  replanned path (``trim_ne``). The flight layer's choice
+  (:data:`avoidd.flight.avoidance.TRIM_GAIN_PER_M`): 0.3 /m (at 3 m/s an integral gain of
+  0.9 /s against PX4's MPC_XY_P 0.95 /s, damping 0.5; at 1 m/s overdamped), limited to its
+  tracking allowance (0.5 m, :data:`avoidd.flight.avoidance.TRIM_LIMIT_M`). On the pure
+  simulator flying session 8's recorded detours (``python -m sitl.tracking_lab``, 3 seeds
+  each) 0.15 /m gave a largest offset of 0.322 m at 3 m/s (0.322 at 1, 0.298 at 2, 0.340 at
+  5 m/s), 0.3 /m 0.296 m (0.289, 0.267, 0.339), 0.45 /m 0.293 m; with 0.35 s of telemetry
+  delay 0.418, 0.425 and 0.432 m: no oscillation, the gain is not taken further.
 * **Cross-track and over-speed feedback** (with the vehicle's velocity given to
   :meth:`PathTracker.command`). PX4's position loop alone is a stiffness of MPC_XY_P
   (0.95 /s) on a vehicle whose velocity loop holds the airframe's drag with its integrator:
