@@ -3,6 +3,7 @@ pickling across it, a real kill of the worker mid-run."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import signal
@@ -107,3 +108,29 @@ async def test_a_cancelled_plan_is_dropped_and_the_next_gets_its_own() -> None:
         assert first.cancelled()
         assert worker.in_process
     same(got, plan_detour((0.0, -12.0), ROW, POLE, **ARGS))
+
+
+@pytest.mark.asyncio
+async def test_a_stopped_worker_is_killed_and_the_plan_made_here() -> None:
+    """SIGSTOP (to the daemon, exactly a wedged process): the plan does not wait on it for
+    more than PLAN_TIMEOUT_S; the worker is killed, said, and threads plan from then on."""
+    import time
+
+    from avoidd.flight.planning_worker import PLAN_TIMEOUT_S
+
+    async with PlanningWorker() as worker:
+        pid = worker._pid()
+        assert pid is not None
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            t0 = time.monotonic()
+            with capture_logs() as logs:
+                got = await worker.plan((0.0, -10.0), ROW, POLE, **ARGS)
+            assert time.monotonic() - t0 < PLAN_TIMEOUT_S + 2.0
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+        same(got, plan_detour((0.0, -10.0), ROW, POLE, **ARGS))
+        assert not worker.in_process
+        (failed,) = [e for e in logs if e["event"] == "planning.worker_failed"]
+        assert "no plan back" in failed["error"]

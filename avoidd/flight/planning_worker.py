@@ -18,7 +18,8 @@ plan before the vehicle flies (:meth:`start`: the interpreter start and the impo
 for while another runs (a preparation overtaken by the trigger) waits the milliseconds it
 has left.
 
-**Failure is never a crash in flight.** A worker process that dies (killed, out of memory) or
+**Failure is never a crash in flight.** A worker process that dies (killed, out of memory),
+does not answer a plan within :data:`PLAN_TIMEOUT_S` (stopped, wedged: it is killed) or
 cannot start is logged (``planning.worker_failed``) and replaced by planning in a thread, as
 before, for the rest of its life: slower, never absent. A worker never started plans in
 threads too (the executor's default when the run has none). A plan's own errors (``NoPathError``,
@@ -51,6 +52,7 @@ from typing import TYPE_CHECKING, Any
 
 import structlog
 
+from avoidd._aio import wait_for
 from avoidd.planning import Row
 from avoidd.planning.detour import plan_detour
 from avoidd.planning.raster import Circle
@@ -68,6 +70,9 @@ log = structlog.get_logger(__name__)
 START_TIMEOUT_S = 30.0
 #: How long :meth:`PlanningWorker.aclose` lets a running plan finish before killing it, s.
 STOP_TIMEOUT_S = 5.0
+#: A plan not back from the worker in this long is a wedged worker (stopped, swapping): it is
+#: killed and the plan made in a thread, s. Plans take 1–10 ms there; the run waits on them.
+PLAN_TIMEOUT_S = 1.0
 
 
 class WorkerLostError(RuntimeError):
@@ -143,10 +148,12 @@ class PlanningWorker:
         self._process, self._conn = process, conn
         self._loop = asyncio.get_running_loop()
         try:
-            await asyncio.to_thread(process.start)  # a new interpreter: not on the loop
-            child.close()
+            try:
+                await asyncio.to_thread(process.start)  # a new interpreter: not on the loop
+            finally:
+                child.close()
             self._loop.add_reader(conn.fileno(), self._readable)
-            await asyncio.wait_for(self._request(None), START_TIMEOUT_S)
+            await wait_for(self._request(None), START_TIMEOUT_S)
         except (WorkerLostError, OSError, TimeoutError) as err:
             self._fail(err, "starting")
             return
@@ -158,9 +165,12 @@ class PlanningWorker:
         (or a thread after a failure); its errors raised here."""
         if self.in_process:
             try:
-                detour: Detour = await self._request((position_ne, row, obstacles, kwargs))
+                detour: Detour = await wait_for(
+                    self._request((position_ne, row, obstacles, kwargs)), PLAN_TIMEOUT_S)
             except WorkerLostError:
                 pass  # said by _fail; planned here instead
+            except TimeoutError:
+                self._fail(TimeoutError(f"no plan back in {PLAN_TIMEOUT_S} s"), "planning")
             else:
                 return detour
         return await asyncio.to_thread(plan_detour, position_ne, row, obstacles, **kwargs)
@@ -207,7 +217,7 @@ class PlanningWorker:
                     future.set_result(value)
                 else:
                     future.set_exception(value)
-        except (EOFError, OSError) as err:
+        except Exception as err:  # the end of the pipe, or a reply that does not unpickle
             self._fail(err, "planning")
 
     def _fail(self, err: BaseException, doing: str) -> None:
@@ -240,4 +250,5 @@ class PlanningWorker:
         return None if self._process is None else self._process.pid
 
 
-__all__ = ["START_TIMEOUT_S", "STOP_TIMEOUT_S", "PlanningWorker", "WorkerLostError"]
+__all__ = ["PLAN_TIMEOUT_S", "START_TIMEOUT_S", "STOP_TIMEOUT_S", "PlanningWorker",
+           "WorkerLostError"]
