@@ -170,6 +170,19 @@ def radar_target(pose: Pose, pole: Pole) -> tuple[float, float]:
             (math.atan2(de, dn) - pose.yaw_rad + math.pi) % (2 * math.pi) - math.pi)
 
 
+def pole_ahead(pose: Pose, distance: float, bearing_deg: float, seed: int
+               ) -> tuple[Pole, CameraRenderer]:
+    """A pole whose near face is ``distance`` from the radar at ``bearing_deg`` off the nose,
+    and the camera that renders it."""
+    radar = sensor_position_ned(pose, MOUNT.radar_translation_m)
+    heading = pose.yaw_rad + math.radians(bearing_deg)
+    reach = distance + 0.15
+    scene = pole_scene(radar[0] + reach * math.cos(heading), radar[1] + reach * math.sin(heading))
+    pole = scene.obstacles[0]
+    assert isinstance(pole, Pole)
+    return pole, CameraRenderer(scene, VEHICLE.camera, MOUNT, width=W, height=H, seed=seed)
+
+
 class TestContourOnRenderedFrames:
     """avoidd's contour extraction (§2.3) on the emulator's frames, at 480×270.
 
@@ -189,14 +202,7 @@ class TestContourOnRenderedFrames:
                              [(4.0, 5.0, 2), (6.0, -6.0, 3), (8.0, 2.0, 4), (12.0, -3.0, 5)])
     def test_pole_found_and_sized(self, distance: float, bearing_deg: float, seed: int) -> None:
         pose = Pose(0.0, 0.0, -2.0, yaw_rad=WEST, pitch_rad=-0.02, roll_rad=0.01)
-        radar = sensor_position_ned(pose, MOUNT.radar_translation_m)
-        heading = pose.yaw_rad + math.radians(bearing_deg)
-        reach = distance + 0.15
-        scene = pole_scene(radar[0] + reach * math.cos(heading),
-                           radar[1] + reach * math.sin(heading))
-        pole = scene.obstacles[0]
-        assert isinstance(pole, Pole)
-        renderer = CameraRenderer(scene, VEHICLE.camera, MOUNT, width=W, height=H, seed=seed)
+        pole, renderer = pole_ahead(pose, distance, bearing_deg, seed)
         image = renderer.render(pose)
         range_m, azimuth = radar_target(pose, pole)
         assert range_m == pytest.approx(distance, abs=1e-6)
@@ -234,14 +240,7 @@ class TestContourOnRenderedFrames:
         the pole: fused, at the stand-in width, and ``one_sided`` (the tracker does not size
         the pole by it)."""
         pose = Pose(0.0, 0.0, -altitude, yaw_rad=WEST)
-        radar = sensor_position_ned(pose, MOUNT.radar_translation_m)
-        heading = pose.yaw_rad + math.radians(bearing_deg)
-        reach = distance + 0.15
-        scene = pole_scene(radar[0] + reach * math.cos(heading),
-                           radar[1] + reach * math.sin(heading))
-        pole = scene.obstacles[0]
-        assert isinstance(pole, Pole)
-        renderer = CameraRenderer(scene, VEHICLE.camera, MOUNT, width=W, height=H, seed=1)
+        pole, renderer = pole_ahead(pose, distance, bearing_deg, seed=1)
         range_m, azimuth = radar_target(pose, pole)
         o = extract_obstacle(renderer.render(pose), range_m, azimuth, extrinsics=EXT,
                              camera=renderer.camera, params=PARAMS)

@@ -31,8 +31,7 @@ thread of this process stands between the loop and the worker. A ``ProcessPoolEx
 the first version used, hands each call and each result through two threads of its own
 (the queue's feeder and the pool's manager), and each of them waits for the interpreter lock.
 A plan the worker makes in 2 ms, median of 30 on this machine: through the pool 3.5 ms alone
-and 27.5 ms beside one busy Python thread (the fusion loop's bookkeeping; in a 6 m/s
-closed-loop flight a 5 ms plan at the trigger took 47 ms, all of it latency); through the
+and 27.5 ms beside one busy Python thread (the fusion loop's bookkeeping); through the
 pipe 14 ms beside that thread, 5.7 ms with the flight processes' 1 ms switch interval
 (:data:`avoidd._aio.FLIGHT_SWITCH_INTERVAL_S`: the loop itself waits for the lock each time
 it wakes).

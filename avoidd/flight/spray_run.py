@@ -195,12 +195,12 @@ PREPARE_DEFER_M = 3.0
 PREPARE_JITTER_M = 0.25
 #: ... and it is made again when the vehicle has drifted this far across the row since, m:
 #: half of :data:`~avoidd.flight.avoidance.PREPARED_ACROSS_M`, so that a start that stands
-#: is well inside what the trigger accepts (at 1 m/s and 1 m the vehicle wanders ±0.4 m
-#: about the row line; a start made 0.42 m off it was 0.57 m from the vehicle at the
+#: is well inside what the trigger accepts (at 1 m/s and 1 m the vehicle wanders tenths of
+#: a metre about the row line; a start made 0.42 m off it was 0.57 m from the vehicle at the
 #: trigger, and the plan made there instead was 52 ms of latency).
 PREPARE_ACROSS_JITTER_M = 0.25
 #: At the trigger a preparation still running is waited for this long, wall-clock s (a plan
-#: takes 1–45 ms in the planning process; one that is not done by then is cancelled).
+#: takes 1–10 ms in the planning process; one that is not done by then is cancelled).
 PREPARED_WAIT_S = 0.1
 #: The mission monitor's period, wall-clock seconds (50 Hz, the telemetry cap).
 MONITOR_PERIOD_S = 0.02

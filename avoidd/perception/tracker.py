@@ -66,7 +66,7 @@ What is done, and what was chosen where the paper is silent (all of it: it has n
   but no measurement: its width is the contour search's stand-in (1 m plus twice the radar's
   lateral error: 1.24–1.28 m for the rendered 0.3 m pole at 3.5–4 m from 1–3 m up, at some
   bearings), and with those in the largest, poles were sized 1.3–1.8 m late in four of nine
-  Scenario A runs of a full bench (each a replan mid-detour). The largest, because the
+  Scenario A runs of a full bench (two of them replanned mid-detour). The largest, because the
   paper's widths are underestimates (Table 4: up to 27.3 % short), a clipped
   contour is a lower bound, and a tree's contour is its 0.3 m trunk on most frames and its
   1.5 m crown on the few where the crown is in the window. Lower quantiles were tried in the
