@@ -49,6 +49,15 @@ class ObstacleReport:
         t = self.track
         return None if t is None or t.get("width_m") is None else t["width_m"] - self.width_m
 
+    @property
+    def uncovered_m(self) -> float | None:
+        """How far the obstacle's true outline reaches beyond the track's disc (its estimated
+        centre and width), metres; negative when the disc covers it with room to spare."""
+        error, t = self.position_error_m, self.track
+        if error is None or t is None or t.get("width_m") is None:
+            return None
+        return error + self.width_m / 2 - float(t["width_m"]) / 2
+
 
 @dataclass
 class Assessment:
