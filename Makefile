@@ -20,8 +20,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check avoidd tests sitl
 	$(BIN)/mypy
 
+# Two pytest-xdist workers: the world-sensor flights one at a time, the simulated-vehicle flights
+# one at a time beside them, the pure tests niced in between (tests/conftest.py, PURE_MODULES).
 test: lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 bench: $(STAMP)
 	$(BIN)/avoidd bench planner --out build/bench

@@ -7,6 +7,7 @@ clone has none, so tests that need it skip with the reason.
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 from collections.abc import Iterator
 from pathlib import Path
@@ -93,3 +94,55 @@ def _allow_repeated_hypothesis_runs() -> None:
 
 if "mutmut" in sys.modules:
     _allow_repeated_hypothesis_runs()
+
+
+#: Test modules of pure logic and offline computation: no process, socket, pty, sleep or wall
+#: clock. Under ``make test`` (pytest-xdist, two workers, ``--dist loadgroup``) each runs whole
+#: on one worker at :data:`PURE_NICE`, so that the flights beside them keep their timing.
+PURE_MODULES = frozenset({
+    "test_bench", "test_bench_fusion", "test_calibration", "test_cli_validate", "test_config",
+    "test_contour", "test_coverage", "test_detour", "test_field_import", "test_flown_path",
+    "test_geo", "test_log", "test_planning", "test_pose_history", "test_projection",
+    "test_radar_captures", "test_radar_decoders", "test_radar_fuzz", "test_radar_nra24_status",
+    "test_raster", "test_service", "test_sim_fit", "test_sim_report", "test_timesync",
+    "test_tracker", "test_tracking_lab", "test_trajectory", "test_world_scene",
+})
+#: The modules that run the world's sensors (a camera rendered at 30 fps of simulated time, its
+#: contours, the radar's pty): about 1.2 cores for a closed-loop flight at 3x. They run one at a
+#: time in the ``world`` group; every other test with a process, socket or clock runs one at a
+#: time in the ``vehicle`` group (a simulated-vehicle flight at 5x: about 0.25 of a core), so
+#: that at most one of each flies at once on two cores.
+WORLD_MODULES = frozenset({
+    "test_camera", "test_closed_loop", "test_daemon", "test_fusion_loop", "test_operator_e2e",
+    "test_radar_cli", "test_radar_reader", "test_sim_world", "test_world_camera",
+    "test_world_radar", "test_world_runner",
+})
+PURE_NICE = 10
+
+
+def _is_pure(item: pytest.Item) -> bool:
+    return item.path.stem in PURE_MODULES
+
+
+def _group(item: pytest.Item) -> str:
+    stem = item.path.stem
+    return stem if stem in PURE_MODULES else "world" if stem in WORLD_MODULES else "vehicle"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+
+
+@pytest.fixture(autouse=True)
+def _worker_priority(request: pytest.FixtureRequest) -> None:
+    """Under xdist, a pure test yields the CPU to a flight (see :data:`PURE_MODULES`). Lowering
+    the nice value again needs root: without it a worker that ran a pure test stays at
+    :data:`PURE_NICE`, and its flights compete with the pure tests as equals."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    want = PURE_NICE if _is_pure(request.node) else 0
+    with contextlib.suppress(PermissionError):
+        os.setpriority(os.PRIO_PROCESS, 0, want)

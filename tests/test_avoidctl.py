@@ -11,7 +11,6 @@ import os
 import re
 import shutil
 import signal
-import subprocess
 import sys
 import time
 from collections.abc import Iterator
@@ -21,6 +20,7 @@ from typing import Any
 import pytest
 from control_stub import FIELD, ServerThread, StubController, socket_dir, until_subscribed
 from structlog.testing import capture_logs
+from tmux_pane import Pane, pane_env
 
 from avoidd.cli.ctl import main
 from avoidd.cli.operator import DEFAULT_SOCKET, LinePrinter
@@ -438,18 +438,15 @@ def test_watch_in_a_real_terminal(columns: int) -> None:
     "stopped"."""
     with capture_logs(), socket_dir() as folder, ServerThread(
             folder / "c.sock", permitted_uids=[os.getuid()]) as served:
-        tmux = ["tmux", "-S", str(folder / "tmux.sock")]
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "TERM": "xterm"}
         command = (f"{sys.executable} -c 'import sys; from avoidd.cli.ctl import main; "
                    f"sys.exit(main())' watch --socket {served.path}")
-        subprocess.run([*tmux, "-f", "/dev/null", "new-session", "-d", "-s", "watch",
-                        "-x", str(columns), "-y", "24", command], check=True, env=env, timeout=10)
+        pane = Pane(folder, command, columns=columns, rows=24,
+                    env=pane_env(PYTHONPATH=str(ROOT)))
         try:
-            subprocess.run([*tmux, "set-option", "-t", "watch", "remain-on-exit", "on"],
-                           check=True, timeout=10)
-            screens = _tmux_story(served, tmux)
+            pane.run("set-option", "-t", "watch", "remain-on-exit", "on")
+            screens = _tmux_story(served, pane)
         finally:
-            subprocess.run([*tmux, "kill-server"], check=False, timeout=10)
+            pane.close()
     start, moved, detour, camera, final = screens
     for screen, joined in screens:
         assert screen == joined, "a line wrapped"
@@ -460,29 +457,10 @@ def test_watch_in_a_real_terminal(columns: int) -> None:
     assert "avoidctl watch: stopped" in "\n".join(final[0])
 
 
-def _pane(tmux: list[str], *flags: str) -> list[str]:
-    out = subprocess.run([*tmux, "capture-pane", "-p", *flags, "-t", "watch"], check=True,
-                         capture_output=True, text=True, timeout=10).stdout
-    return [line.rstrip() for line in out.splitlines()]
-
-
-def _capture(tmux: list[str]) -> tuple[list[str], list[str]]:
-    """The pane as shown, and with wrapped lines joined (-J): equal when nothing wrapped. Taken
-    between two equal joined captures, so that a redraw between the two is not a "wrap"."""
-    for _ in range(20):
-        before = _pane(tmux, "-J")
-        shown = _pane(tmux)
-        joined = _pane(tmux, "-J")
-        if joined == before:
-            break
-    return shown, joined
-
-
-def _wait_screen(tmux: list[str], want: str, timeout: float = 15.0) -> tuple[list[str],
-                                                                              list[str]]:
+def _wait_screen(pane: Pane, want: str, timeout: float = 15.0) -> tuple[list[str], list[str]]:
     deadline = time.monotonic() + timeout
     while True:
-        screen = _capture(tmux)
+        screen = pane.capture()
         if want in "\n".join(screen[0]):
             return screen
         if time.monotonic() > deadline:
@@ -496,24 +474,24 @@ def _bar_fill(screen: list[str]) -> int:
     return progress.count("#")
 
 
-def _tmux_story(served: ServerThread, tmux: list[str]) -> list[tuple[list[str], list[str]]]:
+def _tmux_story(served: ServerThread, pane: Pane) -> list[tuple[list[str], list[str]]]:
     stub = served.stub
     deadline = time.monotonic() + 15
     while served.call(lambda: stub.bus.subscribers) == 0:
         assert time.monotonic() < deadline, "watch never subscribed:\n" + "\n".join(
-            _capture(tmux)[0])
+            pane.capture()[0])
         time.sleep(0.05)
     served.run(stub.start(FIELD, "auto"))
     served.call(lambda: stub.advance(6))
-    start = _wait_screen(tmux, "[MISSION]")
+    start = _wait_screen(pane, "[MISSION]")
     served.call(lambda: stub.advance(8))
-    moved = _wait_screen(tmux, f"{100 * 14 / len(stub.route.items):.0f}%")
+    moved = _wait_screen(pane, f"{100 * 14 / len(stub.route.items):.0f}%")
     served.call(lambda: stub.obstacle(north=20.0, east=-3.0))
     served.call(lambda: stub.detour([0]))
-    detour = _wait_screen(tmux, "IN PROGRESS")
+    detour = _wait_screen(pane, "IN PROGRESS")
     served.call(stub.rejoin)
     served.call(stub.lose_camera)
-    camera = _wait_screen(tmux, "camera LOST")
-    subprocess.run([*tmux, "send-keys", "-t", "watch", "C-c"], check=True, timeout=10)
-    final = _wait_screen(tmux, "avoidctl watch: stopped")
+    camera = _wait_screen(pane, "camera LOST")
+    pane.run("send-keys", "-t", "watch", "C-c")
+    final = _wait_screen(pane, "avoidctl watch: stopped")
     return [start, moved, detour, camera, final]

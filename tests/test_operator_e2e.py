@@ -44,6 +44,7 @@ from sitl.operator import FIELD_STEM, pole_field, pole_world, serve_command, wri
 from tests.conftest import ROOT
 from tests.control_stub import socket_dir
 from tests.notify_socket import NotifyReceiver
+from tests.tmux_pane import Pane, pane_env
 
 TIME_SCALE = 3.0
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -195,24 +196,14 @@ class Terminal:
     """``avoidctl watch`` in an 80 × 24 tmux pane; :meth:`capture` keeps each screen."""
 
     def __init__(self, folder: Path, socket: Path) -> None:
-        self.tmux = ["tmux", "-S", str(folder / "tmux.sock")]
-        command = f"{' '.join(CTL)} watch --socket {socket}"
-        subprocess.run([*self.tmux, "-f", "/dev/null", "new-session", "-d", "-s", "watch",
-                        "-x", "80", "-y", "24", command], check=True, timeout=10,
-                       env={**ENV, "TERM": "xterm"})
+        self.pane = Pane(folder, f"{' '.join(CTL)} watch --socket {socket}", columns=80,
+                         rows=24, env=pane_env(PYTHONPATH=str(ROOT)))
         self.screens: list[list[str]] = []
 
     def capture(self, want: str, timeout: float = 20.0) -> list[str]:
         """The screen once ``want`` is on it; asserts nothing wrapped (``-J`` joins nothing)."""
-        def grab() -> tuple[list[str], list[str]]:
-            shown, joined = (subprocess.run([*self.tmux, "capture-pane", "-p", *flag, "-t",
-                                             "watch"], check=True, capture_output=True,
-                                            text=True, timeout=10).stdout
-                             for flag in ([], ["-J"]))
-            return ([ln.rstrip() for ln in shown.splitlines()],
-                    [ln.rstrip() for ln in joined.splitlines()])
         deadline = time.monotonic() + timeout
-        while want not in "\n".join((screen := grab())[0]):
+        while want not in "\n".join((screen := self.pane.capture())[0]):
             assert time.monotonic() < deadline, f"{want!r} not on screen:\n" + "\n".join(
                 screen[0])
             time.sleep(0.1)
@@ -224,7 +215,7 @@ class Terminal:
         return shown
 
     def close(self) -> None:
-        subprocess.run([*self.tmux, "kill-server"], check=False, timeout=10)
+        self.pane.close()
 
 
 def bar_fill(screen: list[str]) -> int:
