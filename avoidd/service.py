@@ -494,7 +494,8 @@ class Perception:
                 entry.update({"north_m": round(t.north_m, 3), "east_m": round(t.east_m, 3),
                               "width_m": round(t.width_m, 3), "width_source": t.width_source,
                               "hits": t.hits, "fused_hits": t.fused_hits,
-                              "sigma_m": round(t.sigma_m, 3)})
+                              "measured_hits": t.measured_hits, "wide_hits": t.wide_hits,
+                              "wide": t.wide, "sigma_m": round(t.sigma_m, 3)})
         stats = self._sensing.fusion.stats
         self.report.update({
             "detections": self.tracker.detections, "rejected": dict(self.tracker.rejected),

@@ -365,7 +365,8 @@ class TestWidth:
             tr.add(replace(d, wide=(i < 40 and i % 4 == 0)), pose)
             assert tr.tracks[0].width_m == VEHICLE.tracker.radar_only_width_m, i
         (track,) = tr.tracks
-        assert track.fused_hits == 90
+        assert track.fused_hits == track.measured_hits == 90
+        assert (track.wide_hits, track.wide) == (10, True)
         assert track.width_source == "radar_only"
         tr = tracker()
         for i in range(90):
@@ -375,6 +376,7 @@ class TestWidth:
             tr.add(replace(d, wide=(i % 5 == 2 and i < 30)), pose)  # 6 of 30: a fifth
         assert tr.tracks[0].width_m == pytest.approx(0.3)
         assert tr.tracks[0].width_source == "camera"
+        assert (tr.tracks[0].wide_hits, tr.tracks[0].wide) == (6, False)
 
     def test_wide_is_judged_from_the_width_switch_on(self) -> None:
         """Before ``fused_width_n`` fused detections the stand-in holds anyway; from then on
@@ -417,6 +419,7 @@ class TestWidth:
             widths.append(tr.tracks[0].width_m)
         (track,) = tr.tracks
         assert track.fused_hits == n + 20
+        assert track.measured_hits == sum(1 for i in range(n + 20) if i % 3 != 0)
         # n measured ones are in after 1.5 n detections (two of every three)
         assert widths[math.ceil(1.5 * n) - 3] == VEHICLE.tracker.radar_only_width_m
         assert widths[-1] == pytest.approx(0.3)

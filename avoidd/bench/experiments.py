@@ -128,7 +128,9 @@ def fly_one(spec: Spec, vehicle_file: Path, vehicle: VehicleConfig, workdir: Pat
             "detected": r.track is not None,
             "confirmed_range_m": None if r.track is None else r.track["confirmed_range_m"],
             "position_error_m": r.position_error_m, "width_error_m": r.width_error_m,
-            "width_source": None if r.track is None else r.track.get("width_source")}
+            "width_source": None if r.track is None else r.track.get("width_source"),
+            **{k: None if r.track is None else r.track.get(k)
+               for k in ("fused_hits", "measured_hits", "wide_hits", "wide")}}
             for r in a.obstacles],
         "false_tracks": len(a.false_tracks),
         "detours": [{"row": d["row"], "start": d["start"], "outcome": d["outcome"],

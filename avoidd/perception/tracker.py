@@ -151,6 +151,9 @@ class Track:
 
     ``sigma_m`` is the standard error of the centre (``1/√Σw`` of the averaged detections);
     ``width_source`` says whether ``width_m`` is the camera's or the radar-only stand-in.
+    Of the ``fused_hits``, ``measured_hits`` carried a measured width (not one-sided) and
+    ``wide_hits`` an outline wider than the contour window; ``wide`` says the track keeps the
+    stand-in for that (module docstring, "Width").
     """
 
     id: int
@@ -166,6 +169,9 @@ class Track:
     confirmed: bool
     stale: bool
     width_source: WidthSource
+    measured_hits: int = 0
+    wide_hits: int = 0
+    wide: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -497,4 +503,5 @@ class Tracker:
     def _snapshot(self, s: _TrackState) -> Track:
         width, source = s.width(self.config.fused_width_n)
         return Track(s.id, s.north_m, s.east_m, width, s.height_m, s.sigma_m, s.hits,
-                     s.fused_hits, s.first_t, s.last_t, s.confirmed, s.stale, source)
+                     s.fused_hits, s.first_t, s.last_t, s.confirmed, s.stale, source,
+                     measured_hits=s.measured_hits, wide_hits=s.wide_hits, wide=s.wide)
