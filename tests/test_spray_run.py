@@ -15,6 +15,7 @@ import signal
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -41,6 +42,7 @@ from avoidd.flight.spray_run import (
     route_fingerprint,
     rows_completed,
 )
+from avoidd.flight.state import VelocityNed
 from avoidd.planning.coverage import Route
 from avoidd.planning.detour import plan_detour
 from avoidd.planning.geo import LocalFrame
@@ -163,8 +165,10 @@ class TestProgressAndMission:
         """One preparation per start and obstacle set: centimetres of jitter in the surface
         estimate (tick to tick) plan nothing again — a plan that found no path would find
         none again — but a start moved on by more than a grid cell (PREPARE_JITTER_M), or a
-        changed obstacle list, or a vehicle drifted across the row by more than
-        PREPARE_ACROSS_JITTER_M since (the trigger would find that start too far across), do."""
+        changed obstacle list, or a trigger point drifted across the row by more than
+        PREPARE_ACROSS_JITTER_M since (the trigger would find that start too far across), do:
+        the trigger point is the vehicle ``latency_s`` on at its velocity, as the trigger
+        judges it (a vehicle on the row line moving across it counts as where it goes)."""
         cfg = vehicle_cfg()
         route = route_of(small_field(), cfg)
         run = SprayRun(None, route, cfg)  # type: ignore[arg-type]  # no flight: the policy
@@ -181,11 +185,17 @@ class TestProgressAndMission:
         speed = 2.0
         warning, horizon = run.warning_distance(speed), run.planning_horizon(speed)
 
-        async def tick(surface_beyond_horizon_m: float, across_m: float = 0.0) -> None:
+        row = route.rows[0]
+        dn, de = row.direction
+
+        async def tick(surface_beyond_horizon_m: float, across_m: float = 0.0,
+                       across_mps: float = 0.0) -> None:
             r = _RowAhead(0, 10.0, across_m, speed, warning, horizon,
                           [(0, horizon + surface_beyond_horizon_m)])
             run._row_ahead = lambda _s: r  # type: ignore[method-assign]
-            run._prepare(None)  # type: ignore[arg-type]
+            # along the row at ``speed``, across it (to the right) at ``across_mps``
+            v = VelocityNed(speed * dn - across_mps * de, speed * de + across_mps * dn, 0.0)
+            run._prepare(SimpleNamespace(velocity_ned=v))  # type: ignore[arg-type]
             for _ in range(3):  # the preparation task runs to its end
                 await asyncio.sleep(0)
 
@@ -204,11 +214,17 @@ class TestProgressAndMission:
         assert len(starts) == 3
         await tick(1.5, across_m=PREPARE_ACROSS_JITTER_M + 0.01)
         assert len(starts) == 4
-        row = route.rows[0]
         assert row.along_across(*starts[3])[1] == pytest.approx(
             row.along_across(*starts[2])[1] + PREPARE_ACROSS_JITTER_M + 0.01)
         await tick(1.5, across_m=0.05)  # back near the line: 0.21 m from the last start
         assert len(starts) == 4
+        # On the line, but moving back across it: where it will be latency_s on is what counts.
+        lead_s = cfg.avoidance.latency_s
+        await tick(1.5, across_m=0.0, across_mps=0.1 / lead_s)  # 0.1 m on: the same start
+        assert len(starts) == 4
+        await tick(1.5, across_m=0.0, across_mps=-0.02 / lead_s)  # 0.28 m from the last start
+        assert len(starts) == 5
+        assert row.along_across(*starts[4])[1] == pytest.approx(-0.02)
 
 
     @pytest.mark.asyncio
@@ -216,7 +232,6 @@ class TestProgressAndMission:
         """trigger_pose_time: the receipt of the position that brought an obstacle inside the
         horizon when the estimates are those of an evaluation that found nothing inside; None
         when a report or an update came in between (a detection may have put it inside)."""
-        from types import SimpleNamespace
         cfg = vehicle_cfg()
         route = route_of(small_field(), cfg)
         run = SprayRun(None, route, cfg)  # type: ignore[arg-type]  # no flight: the policy

@@ -76,7 +76,8 @@ Choices
   retry point of a deferred plan), ``lead_s`` of flight on, plus :data:`PREPARE_SLACK_S` —
   against the obstacles known then; one plan at a time, made again when the obstacles or that
   point have changed (by more than :data:`PREPARE_JITTER_M` along the row or
-  :data:`PREPARE_ACROSS_JITTER_M` across it) and the last one is done (the newest finished
+  :data:`PREPARE_ACROSS_JITTER_M` across it — across, the vehicle ``lead_s`` on at its
+  velocity, where the trigger judges the start from) and the last one is done (the newest finished
   one is kept meanwhile; one still running at the trigger is waited for, up to
   :data:`PREPARED_WAIT_S`).
   After a deferral (no path from motion yet) the preparation is for a retry
@@ -193,10 +194,11 @@ PREPARE_DEFER_M = 3.0
 #: (the along-row estimate jitters by centimetres from tick to tick; without this each
 #: tick planned again, in vain when the last plan had found no path), m: a grid cell.
 PREPARE_JITTER_M = 0.25
-#: ... and it is made again when the vehicle has drifted this far across the row since, m:
-#: half of :data:`~avoidd.flight.avoidance.PREPARED_ACROSS_M`, so that a start that stands
-#: is well inside what the trigger accepts (at 1 m/s and 1 m the vehicle wanders tenths of
-#: a metre about the row line; a start made 0.42 m off it was 0.57 m from the vehicle at the
+#: ... and it is made again when the point the trigger would judge it from (the vehicle
+#: ``latency_s`` on at its velocity) has moved this far across the row since, m: half of
+#: :data:`~avoidd.flight.avoidance.PREPARED_ACROSS_M`, so that a start that stands is well
+#: inside what the trigger accepts (at 1 m/s and 1 m the vehicle wanders tenths of a metre
+#: about the row line; a start made 0.42 m off it was 0.57 m from the vehicle at the
 #: trigger, and the plan made there instead was 52 ms of latency).
 PREPARE_ACROSS_JITTER_M = 0.25
 #: At the trigger a preparation still running is waited for this long, wall-clock s (a plan
@@ -1087,27 +1089,34 @@ class SprayRun:
         if nearest <= trigger_m or nearest > trigger_m + r.speed_mps * PREPARE_AHEAD_S:
             return
         obstacles = tuple(self._obstacles)
+        row = self._route.rows[r.row_index]
+        dn, de = row.direction
         # Where execute() will plan from: the vehicle at the trigger, ``lead_s`` of flight on,
-        # and PREPARE_SLACK_S more (the trigger may come a monitor period late).
-        lead_s = (self._cfg.avoidance.latency_s * self._time_scale + PREPARE_SLACK_S)
+        # and PREPARE_SLACK_S more (the trigger may come a monitor period late). Across the
+        # row, the point execute() judges the start against (_check_prepared): the vehicle
+        # ``lead_s`` on at its velocity now (a start made at its offset alone was 0.52 m
+        # across from that point at the trigger, and the plan made then 50 ms of latency).
+        trigger_lead_s = self._cfg.avoidance.latency_s * self._time_scale
+        lead_s = trigger_lead_s + PREPARE_SLACK_S
         s_start = r.s_here + (nearest - trigger_m) + r.speed_mps * lead_s
+        vn, ve = (0.0, 0.0) if s.velocity_ned is None else (s.velocity_ned.north_mps,
+                                                            s.velocity_ned.east_mps)
+        across_m = r.across_m + (ve * dn - vn * de) * trigger_lead_s
         # The last one stands while its start is still ahead of where the vehicle will plan
         # from, by no more than PREPARE_MOVED_M (a start further on only lengthens the
         # straight run into the detour; _check_prepared judges it at the trigger).
         if (p is not None and p.row_index == r.row_index and p.obstacles == obstacles
                 and p.s_start - PREPARE_MOVED_M <= s_start <= p.s_start + PREPARE_JITTER_M
-                and abs(r.across_m - p.across_m) <= PREPARE_ACROSS_JITTER_M):
+                and abs(across_m - p.across_m) <= PREPARE_ACROSS_JITTER_M):
             return
-        row = self._route.rows[r.row_index]
-        dn, de = row.direction
-        start = (row.start_ned[0] + s_start * dn - r.across_m * de,
-                 row.start_ned[1] + s_start * de + r.across_m * dn)
+        start = (row.start_ned[0] + s_start * dn - across_m * de,
+                 row.start_ned[1] + s_start * de + across_m * dn)
         executor = self._executor()
         log.info("run.prepare", row=r.row_index, start_ne=(round(start[0], 2), round(start[1], 2)),
                  trigger_m=round(trigger_m, 2), obstacles=len(obstacles))
         task = asyncio.create_task(executor.prepare(start, r.row_index, obstacles),
                                    name="run:prepare")
-        self._prepared = _Prepared(r.row_index, s_start, r.across_m, obstacles, task)
+        self._prepared = _Prepared(r.row_index, s_start, across_m, obstacles, task)
         if deferred:
             self._retry_ahead_m, self._just_deferred = trigger_m, False
 
