@@ -415,7 +415,7 @@ class AvoidanceExecutor:
             state = self._v.state
             here = self._frames.vehicle_route_ne(state)
             assert here is not None  # healthy on connect: the global position is known
-            vn, ve = _velocity_ne(state)
+            vn, ve = velocity_ne(state)
             ahead = (here[0] + vn * lead_s, here[1] + ve * lead_s)
             record = DetourRecord(row_index, here,
                                   [(c.x, c.y, 2 * c.radius_m) for c in obstacles], start="motion")
@@ -604,7 +604,7 @@ class AvoidanceExecutor:
         down = s.position_ned.down_m
         path = self._path(detour, fly.row, cruise_mps=fly.cruise_mps, start_speed=start_speed)
         first = path.tracker.command((s.position_ned.north_m, s.position_ned.east_m),
-                                     None if s.velocity_ned is None else _velocity_ne(s))
+                                     None if s.velocity_ned is None else velocity_ne(s))
         yaw0 = (_heading_deg(first.velocity) if start_speed > STOPPED_MPS
                 else _path_yaw(path.tracker.points))
         async with self._v.offboard(PositionNed(*first.position, down), yaw_deg=yaw0,
@@ -689,7 +689,7 @@ class AvoidanceExecutor:
                 s = self._v.state
                 if s.position_ned is None:
                     raise FlightError("avoid.fly", "NO_POSITION", "no local position")
-                vn, ve = _velocity_ne(s)
+                vn, ve = velocity_ne(s)
                 # Where the vehicle will be when this setpoint takes effect (one period on).
                 here = (s.position_ned.north_m + vn * predict_s,
                         s.position_ned.east_m + ve * predict_s)
@@ -876,7 +876,8 @@ def _length(points: Sequence[NE]) -> float:
     return sum(math.dist(a, b) for a, b in pairwise(points))
 
 
-def _velocity_ne(s: VehicleState) -> NE:
+def velocity_ne(s: VehicleState) -> NE:
+    """The vehicle's horizontal velocity (north, east), m/s; zero when none is reported."""
     return (0.0, 0.0) if s.velocity_ned is None else (s.velocity_ned.north_mps,
                                                       s.velocity_ned.east_mps)
 

@@ -153,6 +153,7 @@ from avoidd.flight.avoidance import (
     Frames,
     SetpointHook,
     planning_inflation_m,
+    velocity_ne,
 )
 from avoidd.flight.metrics import FlightMetrics, ObstacleTrack, write_json_atomic
 from avoidd.flight.mission_items import MissionPlan, Waypoint
@@ -1099,8 +1100,7 @@ class SprayRun:
         trigger_lead_s = self._cfg.avoidance.latency_s * self._time_scale
         lead_s = trigger_lead_s + PREPARE_SLACK_S
         s_start = r.s_here + (nearest - trigger_m) + r.speed_mps * lead_s
-        vn, ve = (0.0, 0.0) if s.velocity_ned is None else (s.velocity_ned.north_mps,
-                                                            s.velocity_ned.east_mps)
+        vn, ve = velocity_ne(s)
         across_m = r.across_m + (ve * dn - vn * de) * trigger_lead_s
         # The last one stands while its start is still ahead of where the vehicle will plan
         # from, by no more than PREPARE_MOVED_M (a start further on only lengthens the
