@@ -42,6 +42,7 @@ from avoidd.flight.avoidance import (
     detour_tracker,
 )
 from avoidd.planning.trajectory import extend
+from avoidd.planning.velocity_bias import VelocityBias
 from sitl.vehicle.manoeuvres import (
     DT,
     MISSION_START,
@@ -103,7 +104,7 @@ def recorded_paths(runs: Path) -> list[tuple[str, list[NE]]]:
 
 
 def fly(path: Sequence[NE], seed: int, *, speed_mps: float, link: Link = Link(),
-        feedback: bool = True) -> float:
+        feedback: bool = True, bias: bool = True) -> float:
     """Fly ``path`` (relative to its start) from a mission line at ``speed_mps``; the largest
     offset of the reported track from it (metres, DetourRecord's measure)."""
     f = hover(seed, alt=3.0)
@@ -115,6 +116,7 @@ def fly(path: Sequence[NE], seed: int, *, speed_mps: float, link: Link = Link(),
     f.run(CRUISE_S)
     seen: deque[tuple[float, tuple[float, float, float], tuple[float, float, float]]] = deque()
     next_report = ap.t
+    estimator = VelocityBias()
 
     def step() -> None:
         nonlocal next_report
@@ -123,6 +125,8 @@ def fly(path: Sequence[NE], seed: int, *, speed_mps: float, link: Link = Link(),
             next_report = ap.t + link.telemetry_period_s
         while len(seen) > 1 and seen[1][0] <= ap.t - link.delay_s + 1e-9:
             seen.popleft()
+            _, p, v = seen[0]  # delivered now, stamped on arrival
+            estimator.add(ap.t, (p[0], p[1]), (v[0], v[1]))
         f.run(DT)
 
     for _ in range(round(max(link.delay_s, link.telemetry_period_s) / DT) + 2):
@@ -142,7 +146,8 @@ def fly(path: Sequence[NE], seed: int, *, speed_mps: float, link: Link = Link(),
             _, p, v = seen[0]
             here = (p[0] + v[0] * link.setpoint_period_s, p[1] + v[1] * link.setpoint_period_s)
             cmd = tracker.command(here, (v[0], v[1]) if feedback else None,
-                                  link.setpoint_period_s)
+                                  link.setpoint_period_s,
+                                  estimator.estimate() if bias else None)
             if started:
                 record.flown_ne.append((p[0], p[1]))
             if cmd.progress_m >= rejoin_s - REJOIN_TOLERANCE_M:
@@ -172,6 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="simulated s between setpoints (0.15)")
     parser.add_argument("--no-feedback", action="store_true",
                         help="the tracker without the vehicle's velocity")
+    parser.add_argument("--no-bias", action="store_true",
+                        help="the tracker without the reported velocity's bias")
     args = parser.parse_args(argv)
     paths = [(name, p) for name, p in recorded_paths(args.runs) if args.only in name]
     if not paths:
@@ -179,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                      f"matching {args.only!r}")
     link = Link(args.delay, TELEMETRY_PERIOD_S, args.setpoint_period)
     results = sorted((fly(p, seed, speed_mps=args.speed, link=link,
-                          feedback=not args.no_feedback), name, seed)
+                          feedback=not args.no_feedback, bias=not args.no_bias), name, seed)
                      for name, p in paths for seed in args.seeds)
     offsets = [r[0] for r in results]
     print(f"{len(offsets)} detour flights at {args.speed:g} m/s: largest offset "

@@ -209,6 +209,20 @@ class TestVehicle:
         assert [e["reason"] for e in disarmed] == ["landing"]
         assert disarmed[0]["t"] - sim.events("landed")[-1]["t"] == pytest.approx(2.0, abs=0.05)
 
+    async def test_the_velocity_bias_is_read_from_telemetry(self, sim: SimVehicle) -> None:
+        """Hovering, the simulated EKF's velocity reads its bias while the position stands
+        still: :meth:`Vehicle.velocity_bias` (in vehicle m/s at the simulator's 10×) finds
+        it within 0.08 m/s of the truth."""
+        async with Vehicle.connect(sim.url, timeout=20.0) as v:
+            await _airborne(v)
+            await asyncio.sleep(8.0 / SPEED)  # settled in Hold, the window full
+            got = v.velocity_bias(SPEED)
+            truth = (await asyncio.to_thread(sim.state))["velocity_bias_ne"]
+            assert got is not None
+            assert math.dist(got, truth) < 0.08, (got, truth)
+            assert math.hypot(*truth) > 0.1  # seed 21: a bias worth finding
+            await v.land(timeout=30.0)
+
     async def test_small_mission_flown_to_completion(self, sim: SimVehicle) -> None:
         """From the ground: mission takeoff, then 3 m/s with the pump on, pump off, all reached."""
         waypoints = [_at(15, 0, 3, speed_mps=3.0, actuator=1.0), _at(15, 15, 3, actuator=0.0),

@@ -75,6 +75,17 @@ class TestPathTracker:
                                 end_speed_mps=3.0)
             assert t.speed_at(10.0) <= plain.speed_at(10.0) + 1e-12
 
+    def test_a_path_that_doubles_back_is_taken_at_overshoot_over_response(self) -> None:
+        """Past 90° the vertex is the nearest point of the path to a vehicle running on past
+        it: a 169° reversal is taken at overshoot / response = 0.2 m/s (with sin 169° it was
+        the 0.75 m/s floor of cruise × 0.25), and a 120° turn at the same."""
+        for turn_deg in (169.0, 120.0):
+            a = math.radians(180.0 - turn_deg)
+            pts = [(0.0, 0.0), (0.0, 10.0), (5 * math.sin(a), 10.0 - 5 * math.cos(a))]
+            t = PathTracker(pts, cruise_mps=3.0, accel_mps2=1.5, start_speed_mps=3.0,
+                            end_speed_mps=3.0, corner_overshoot_m=0.2, response_s=1.0)
+            assert t.speed_at(10.0) == pytest.approx(0.2)
+
     def test_a_slow_down_is_commanded_early_not_a_speed_up(self) -> None:
         """With ``anticipate_s`` the speed sent before a corner is the profile's that much
         flight time further on (PX4 follows a falling speed late); from a stop it is not."""
@@ -217,6 +228,37 @@ class TestCrossTrackTrim:
         assert t.command((3.0, 5.0), (0.0, 2.0)).velocity[0] == pytest.approx(-1.5)
         # The position setpoint is the same with or without the feedback.
         assert c.position == plain.position
+
+    def test_the_velocity_bias_across_is_fed_forward_and_not_damped(self) -> None:
+        """A reported velocity reading ``b`` above the truth: PX4 flies ``−b`` against its
+        setpoint, so ``b`` across the path is added to the feed-forward and taken off the
+        velocity the damping sees; along the path nothing changes; beyond ``bias_limit_mps``
+        it is clamped; with no limit, or a bias that is no number, it is not used."""
+        kw = {"cruise_mps": 2.0, "accel_mps2": 1.0, "start_speed_mps": 2.0,
+              "end_speed_mps": 2.0, "lead_m": 0.3, "cross_gain_per_s": 2.0,
+              "cross_damping": 1.0, "cross_limit_mps": 1.5}
+        t = PathTracker(self.STRAIGHT, bias_limit_mps=0.5, **kw)
+        # On the path, reading 0.3 m/s north that is all bias: 0.3 north sent, no damping.
+        c = t.command((0.0, 5.0), (0.3, 2.0), None, (0.3, 0.1))
+        assert c.velocity == pytest.approx((0.3, 2.0))
+        # Without the bias the reading is damped: 0.3 m/s south.
+        assert t.command((0.0, 5.0), (0.3, 2.0)).velocity == pytest.approx((-0.3, 2.0))
+        # 0.2 m north, drifting north 0.1 m/s beyond a bias of 0.2: −0.4 − 0.1 + 0.2.
+        c = t.command((0.2, 5.0), (0.3, 2.0), None, (0.2, 0.0))
+        assert c.velocity == pytest.approx((-0.3, 2.0))
+        # Clamped: a bias of 0.9 m/s counts as 0.5 (−1·(0.9 − 0.5) + 0.5).
+        c = t.command((0.0, 5.0), (0.9, 2.0), None, (0.9, 0.0))
+        assert c.velocity == pytest.approx((0.1, 2.0))
+        # Not used: no limit, or no number.
+        off = PathTracker(self.STRAIGHT, **kw)
+        assert off.command((0.0, 5.0), (0.3, 2.0), None, (0.3, 0.0)).velocity == \
+            pytest.approx((-0.3, 2.0))
+        assert t.command((0.0, 5.0), (0.3, 2.0), None, (math.nan, 0.0)).velocity == \
+            pytest.approx((-0.3, 2.0))
+        # The position setpoint is the same with or without it.
+        assert c.position == t.command((0.0, 5.0)).position
+        with pytest.raises(ValueError, match="bias_limit_mps"):
+            PathTracker(self.STRAIGHT, bias_limit_mps=-1.0, **kw)
 
     def test_overspeed_feedback_slows_only_a_vehicle_too_fast(self) -> None:
         """A vehicle flying above the profile speed gets it less gain × the excess (never
@@ -596,6 +638,24 @@ class TestLag:
         assert plain.lag_m == 0.0
         with pytest.raises(ValueError, match="lag"):
             PathTracker(_straight(), cruise_mps=1.0, accel_mps2=1.0, lag_gain=-0.1)
+
+    def test_a_vehicle_slowing_as_told_for_a_corner_ahead_is_not_held_back(self) -> None:
+        """The shortfall is against the speed asked for: a vehicle that flies each command's
+        speed into the anticipated slow-down before a 90° corner learns no lag (against the
+        profile at the vehicle it learnt 1 m, and PX4 flew the corner at twice its speed)."""
+        t = PathTracker([(0.0, 0.0), (0.0, 30.0), (10.0, 30.0)], cruise_mps=3.0,
+                        accel_mps2=1.5, start_speed_mps=3.0, end_speed_mps=3.0, lead_m=0.3,
+                        anticipate_s=1.0, lag_gain=0.5, lag_limit_m=1.0)
+        east, asked = 10.0, 3.0
+        t.command((0.0, east))
+        slowed = False
+        while east < 29.5:
+            east += asked * 0.15
+            c = t.command((0.0, east), None, 0.15)
+            asked = math.hypot(*c.velocity)
+            slowed = slowed or asked < 0.6 * t.speed_at(c.progress_m)
+            assert t.lag_m == pytest.approx(0.0, abs=1e-9)
+        assert slowed  # the anticipation did ask for less than the profile at the vehicle
 
     def test_off_by_default_and_its_limits(self) -> None:
         """Without ``lag_gain`` a period learns nothing; the default limit is 1 m; a limit of

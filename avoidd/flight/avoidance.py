@@ -129,6 +129,11 @@ OVERSPEED_GAIN = 1.0
 #: choice: half the shortfall, at most 1 m of extra lead (PX4's pull of ~1 m/s at most).
 LAG_GAIN = 0.5
 LAG_LIMIT_M = 1.0
+#: The largest reported-velocity bias across the path the tracker compensates
+#: (trajectory.PathTracker, "Velocity bias"), m/s. A wrong estimate moves the vehicle
+#: (1 + CROSS_DAMPING) × error / (CROSS_GAIN_PER_S + MPC_XY_P) off the path at most: 0.34 m
+#: at this limit, inside the tracking allowance. EKF2 on SIH reads 0.1–0.7 m/s.
+VELOCITY_BIAS_LIMIT_MPS = 0.5
 #: A prepared detour is flown only if its start is within this distance across the row
 #: of where the vehicle would plan from, m (it flies a straight line to the start).
 PREPARED_ACROSS_M = 0.5
@@ -189,7 +194,7 @@ def detour_tracker(points: Sequence[NE], *, cruise_mps: float, start_speed_mps: 
                        trim_ne=trim_ne, cross_gain_per_s=CROSS_GAIN_PER_S,
                        cross_damping=CROSS_DAMPING, cross_limit_mps=CROSS_LIMIT_MPS,
                        overspeed_gain=OVERSPEED_GAIN, lag_gain=LAG_GAIN,
-                       lag_limit_m=LAG_LIMIT_M)
+                       lag_limit_m=LAG_LIMIT_M, bias_limit_mps=VELOCITY_BIAS_LIMIT_MPS)
 
 
 def planning_inflation_m(config: VehicleConfig) -> float:
@@ -725,8 +730,9 @@ class AvoidanceExecutor:
                         pending = asyncio.create_task(self._plan_async(
                             prefix[-1], fly.row, list(seen), escape=False),
                             name="avoid:replan")
+                bias = self._v.velocity_bias(fly.time_scale)
                 cmd = path.tracker.command(
-                    here, None if s.velocity_ned is None else (vn, ve), predict_s)
+                    here, None if s.velocity_ned is None else (vn, ve), predict_s, bias)
                 if ne is not None:
                     record.flown_ne.append(_r(ne))
                 # At the rejoin point with a replan still running, fly on along the runout.
@@ -737,6 +743,7 @@ class AvoidanceExecutor:
                     log.info("avoid.rejoin_reached", progress_m=round(cmd.progress_m, 2),
                              cross_track_m=round(cmd.cross_track_m, 2),
                              trim_ne=_r(path.tracker.trim_ne),
+                             velocity_bias_ne=None if bias is None else _r(bias),
                              open_conflict=None if conflict is None else conflict[0])
                     record.rejoin_ne = record.planned_ne[-1] if record.planned_ne else None
                     assert record.rejoin_ne is not None

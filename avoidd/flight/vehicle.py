@@ -91,6 +91,7 @@ from avoidd.flight.state import (
     VehicleState,
     VelocityNed,
 )
+from avoidd.planning.velocity_bias import VelocityBias
 
 log = structlog.get_logger()
 
@@ -134,6 +135,7 @@ class Vehicle:
         self._require_home = require_home
         self._call_timeout = call_timeout
         self._state = VehicleState()
+        self._bias = VelocityBias()
         self._changed: asyncio.Event | None = None
         self._tasks: TaskOwner | None = None
         self._executor: ThreadPoolExecutor | None = None
@@ -398,9 +400,18 @@ class Vehicle:
         if not all(math.isfinite(x) for x in (p.north_m, p.east_m, p.down_m,
                                                v.north_m_s, v.east_m_s, v.down_m_s)):
             return  # an invalid estimate is none: the last one ages (position_ned_t_s)
+        now = time.monotonic()
+        self._bias.add(now, (p.north_m, p.east_m), (v.north_m_s, v.east_m_s))
         self._update(position_ned=PositionNed(p.north_m, p.east_m, p.down_m),
                      velocity_ned=VelocityNed(v.north_m_s, v.east_m_s, v.down_m_s),
-                     position_ned_t_s=time.monotonic())
+                     position_ned_t_s=now)
+
+    def velocity_bias(self, time_scale: float = 1.0) -> tuple[float, float] | None:
+        """How far the reported horizontal velocity reads above the reported position's own
+        rate over the last 2 s of vehicle time, (north, east) m/s
+        (:mod:`avoidd.planning.velocity_bias`); None until telemetry covers the window.
+        ``time_scale``: vehicle seconds per wall-clock second (a simulator running faster)."""
+        return self._bias.estimate(time_scale)
 
     def _apply_attitude(self, a: Any) -> None:
         roll, pitch = float(a.roll_deg), float(a.pitch_deg)

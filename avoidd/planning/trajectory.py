@@ -26,7 +26,9 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   ``corner_overshoot_m``, to ``corner_overshoot_m / (response_s · sin θ)``: a vehicle that
   answers a new direction ``response_s`` late runs on about ``v · response_s · sin θ`` to the
   outside of the corner (at 3 m/s the fitted PX4 simulator overshot a 20° corner by 0.66 m, and
-  cut a 57° slalom crossing to within 2.3 m of a tree planned at 3.25 m) — approached and left with
+  cut a 57° slalom crossing to within 2.3 m of a tree planned at 3.25 m); past 90°, where the
+  path doubles back, ``v · response_s`` (sin θ taken as 1: with sin 170° a replanned reversal
+  was taken at 0.75 m/s, not 0.2, and run 0.53 m past) — approached and left with
   ``accel_mps2``; starting from ``start_speed_mps`` (the vehicle's speed now: 0 after a brake,
   the row speed when avoiding from motion). ``end_speed_mps`` is the speed at the path's end
   (the row speed when the mission resumes there, so the vehicle need not stop). With
@@ -72,16 +74,32 @@ asks :meth:`PathTracker.command` for a position and velocity setpoint
   sitl.tracking_lab``): 2 /s, 1.0, 1.5 m/s and 1.0 took the largest offset from 0.75 m to
   0.33 m (on a straight line: from 0.47 to 0.34 m, the floor its turbulence leaves); 3 /s
   went unstable with 0.35 s of telemetry delay, 2 /s degraded to 0.44 m there.
+* **Velocity bias** (with ``bias_limit_mps`` > 0 and a ``velocity_bias`` given to
+  :meth:`PathTracker.command`: :mod:`avoidd.planning.velocity_bias`). PX4 flies the
+  *reported* velocity, so a reported velocity ``b`` above the position's own rate moves the
+  vehicle at ``−b`` against whatever it is sent, and the damping term above, fed the same
+  reported velocity, pushes with it: the trim had to learn 2·b / MPC_XY_P, not b / MPC_XY_P
+  (0.44 m for 0.21 m/s in ``sitl.tracking_lab``; a third of the 3 m/s detours there ran into
+  its 0.5 m limit), and learnt it only over the distance flown. The bias across the path,
+  clamped to ``bias_limit_mps``, is added to the velocity feed-forward and taken off the
+  velocity the damping sees; along the path nothing changes (the over-speed feedback and the
+  corner speeds were fitted with the along-track reading as it is). The trim learns what
+  is left. On the pure simulator's recorded detours (session 10's two flight benches, 3
+  seeds) the mean largest offset at 3 m/s went from 0.215/0.217 m to 0.189/0.181 m, the p90
+  from 0.280/0.282 to 0.234/0.230 m.
 * **Lag** (with ``lag_gain`` > 0 and the period ``dt_s`` given to :meth:`PathTracker.command`).
   The carrot is placed from the vehicle, so a vehicle held back — the estimator's velocity
   bias is whole at low speed (0.2–0.3 m/s in SIH), as much as a 110° corner's speed of
   0.21 m/s — settles ``bias / MPC_XY_P`` behind a carrot only a few centimetres ahead and
   never advances (a way out in the closed loop sat at its first corner until the stall
-  timeout). Each command the shortfall of the progress against the profile speed × ``dt_s``
-  (the setpoint period, vehicle seconds: nominal, so a late loop only underestimates it) is
-  integrated, × ``lag_gain``, into an extra lead clamped to [0, ``lag_limit_m``]: held back,
+  timeout). Each command the shortfall of the progress against the speed last asked for ×
+  ``dt_s`` (the setpoint period, vehicle seconds: nominal, so a late loop only underestimates
+  it) is integrated, × ``lag_gain``, into an extra lead clamped to [0, ``lag_limit_m``]: held back,
   the carrot moves on at up to the profile's pace until PX4's pull beats the bias; keeping
-  up, it shrinks back.
+  up, it shrinks back. The speed asked for is the profile's with the anticipated slow-down,
+  not the profile at the vehicle: against that, a vehicle slowing 1 s ahead of a corner as
+  told read as held back, the lead wound up to its 1 m limit, and PX4 flew a 0.58 m/s corner
+  at 1.5 m/s (0.30 m off a 20° corner at 3 m/s in ``sitl.tracking_lab``).
 * **Done** when the projection is within :attr:`done_m` of the end.
 
 All positions are (north, east) metres in one frame, the caller's.
@@ -127,7 +145,7 @@ class PathTracker:
                  trim_ne: NE = (0.0, 0.0), cross_gain_per_s: float = 0.0,
                  cross_damping: float = 0.0, cross_limit_mps: float = 1.5,
                  overspeed_gain: float = 0.0, lag_gain: float = 0.0,
-                 lag_limit_m: float = 1.0) -> None:
+                 lag_limit_m: float = 1.0, bias_limit_mps: float = 0.0) -> None:
         pts = [points[0]]
         for p in points[1:]:
             if math.dist(p, pts[-1]) > 1e-6:
@@ -145,8 +163,8 @@ class PathTracker:
                 and overspeed_gain >= 0):
             msg = "cross_gain_per_s, cross_damping, cross_limit_mps, overspeed_gain must be >= 0"
             raise ValueError(msg)
-        if not (lag_gain >= 0 and lag_limit_m >= 0):
-            msg = "lag_gain and lag_limit_m must be >= 0"
+        if not (lag_gain >= 0 and lag_limit_m >= 0 and bias_limit_mps >= 0):
+            msg = "lag_gain, lag_limit_m and bias_limit_mps must be >= 0"
             raise ValueError(msg)
         self.points = tuple(pts)
         self.cruise_mps = cruise_mps
@@ -163,7 +181,9 @@ class PathTracker:
         self.overspeed_gain = overspeed_gain
         self.lag_gain = lag_gain
         self.lag_limit_m = lag_limit_m
+        self.bias_limit_mps = bias_limit_mps
         self._lag = 0.0
+        self._asked_mps = min(cruise_mps, max(0.0, start_speed_mps))
         self._cum = [0.0]
         for a, b in pairwise(pts):
             self._cum.append(self._cum[-1] + math.dist(a, b))
@@ -172,7 +192,9 @@ class PathTracker:
         for a, b, c in zip(pts, pts[1:], pts[2:], strict=False):
             cos_turn = _cos_turn(a, b, c)
             v = cruise_mps * max(min_corner_fraction, cos_turn)
-            sin_turn = math.sqrt(max(0.0, 1.0 - min(1.0, cos_turn) ** 2))
+            # Past 90° the new leg heads back: a vehicle running on past the vertex is that
+            # far from the path (the vertex is the nearest point of it), not d · sin θ.
+            sin_turn = 1.0 if cos_turn < 0 else math.sqrt(max(0.0, 1.0 - min(1.0, cos_turn) ** 2))
             if corner_overshoot_m is not None and sin_turn > 1e-9:
                 v = min(v, corner_overshoot_m / (response_s * sin_turn))
             self._corner_speed.append(v)
@@ -243,14 +265,18 @@ class PathTracker:
         return self._lag
 
     def command(self, position: NE, velocity: NE | None = None,
-                dt_s: float | None = None) -> Command:
+                dt_s: float | None = None, velocity_bias: NE | None = None) -> Command:
         """The setpoint for a vehicle at ``position``; progress only moves forward. With the
         vehicle's ``velocity`` the feedback of the module docstring is added; with the period
-        ``dt_s`` since the last command, the lag."""
+        ``dt_s`` since the last command, the lag; with the reported velocity's
+        ``velocity_bias`` (and ``bias_limit_mps`` > 0), its compensation."""
         s, cross = self.project(position)
         advanced = max(0.0, s - self._progress)
         if dt_s is not None and self.lag_gain > 0 and math.isfinite(s):
-            shortfall = self.speed_at(self._progress) * dt_s - advanced
+            # Against the speed last asked for (the anticipated slow-down included): against the
+            # profile at the vehicle, a vehicle slowing for a corner ahead as it was told to
+            # read as held back, and the extra lead carried it through the corner too fast.
+            shortfall = self._asked_mps * dt_s - advanced
             self._lag = min(self.lag_limit_m,
                             max(0.0, self._lag + self.lag_gain * shortfall))
         self._progress = max(self._progress, s)
@@ -276,16 +302,18 @@ class PathTracker:
             for s_k, v_k in zip(self._cum[1:], self._corner_speed[1:], strict=True):
                 if s <= s_k < target_s:
                     speed = min(speed, v_k)
+        self._asked_mps = speed
         vel = (tangent[0] * speed, tangent[1] * speed)
         if velocity is not None:
-            vel = self._feedback(position, velocity, s, tangent, speed)
+            vel = self._feedback(position, velocity, s, tangent, speed, velocity_bias)
         done = self.length_m - s <= self.done_m
         return Command(target, vel, s, cross, done)
 
     def _feedback(self, position: NE, velocity: NE, s: float, tangent: NE,
-                  speed: float) -> NE:
-        """The velocity feed-forward with the cross-track and over-speed corrections
-        (module docstring): ``tangent`` and ``speed`` at the carrot, ``s`` the progress."""
+                  speed: float, bias: NE | None) -> NE:
+        """The velocity feed-forward with the cross-track and over-speed corrections and
+        the bias compensation (module docstring): ``tangent`` and ``speed`` at the carrot,
+        ``s`` the progress."""
         plain = (tangent[0] * speed, tangent[1] * speed)
         over = max(0.0, velocity[0] * tangent[0] + velocity[1] * tangent[1] - speed)
         speed = max(0.0, speed - self.overspeed_gain * over)
@@ -298,8 +326,13 @@ class PathTracker:
         length = self._cum[leg + 1] - self._cum[leg]
         normal = (-(be - ae) / length, (bn - an) / length)
         error = (position[0] - at[0]) * normal[0] + (position[1] - at[1]) * normal[1]
-        across = velocity[0] * normal[0] + velocity[1] * normal[1]
-        push = -self.cross_gain_per_s * error - self.cross_damping * across
+        bias_across = 0.0
+        if bias is not None and self.bias_limit_mps > 0 and all(map(math.isfinite, bias)):
+            bias_across = max(-self.bias_limit_mps, min(self.bias_limit_mps,
+                                                         bias[0] * normal[0] + bias[1] * normal[1]))
+        # The vehicle's own motion across the path: the reported velocity less its bias.
+        across = velocity[0] * normal[0] + velocity[1] * normal[1] - bias_across
+        push = -self.cross_gain_per_s * error - self.cross_damping * across + bias_across
         if not (math.isfinite(push) and math.isfinite(speed)):
             return plain  # a position or velocity that is no number earns no correction
         push = max(-self.cross_limit_mps, min(self.cross_limit_mps, push))

@@ -1044,6 +1044,9 @@ class Autopilot:
             "position_ned": [round(v, 3) for v in self.body.pos],
             "estimated_ned": [round(v, 3) for v in self.est_pos],
             "velocity_ned": [round(v, 3) for v in self.body.vel],
+            # The estimated velocity's bias (whole in hover; along the track it fades with speed).
+            "velocity_bias_ne": [round(self.estimator.slow[i] + self.estimator.fast[i], 4)
+                                 for i in range(2)],
             "yaw_deg": round(math.degrees(self.body.yaw), 2),
             "lat_deg": round(lat, 8), "lon_deg": round(lon, 8), "alt_amsl_m": round(alt, 3),
             "home": self.home,
