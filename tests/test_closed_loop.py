@@ -36,9 +36,13 @@ FIELD = strip_field(*HOME, speed_mps=2.0, length_m=60.0, name="closed-loop strip
 ROUTE = plan_spray_route(FIELD, VEHICLE)
 SAFETY_RADIUS_M = VEHICLE.airframe.wheelbase_m / 2 + VEHICLE.avoidance.safety_margin_m
 #: Faults, in simulated seconds (take-off ≈ 15 s, row 0 from ≈ 25 s, the pole's detour
-#: ≈ 38–55 s, row 1 from ≈ 75 s: measured on this strip).
+#: ≈ 38–55 s, row 1 from ≈ 78 s, its pole abeam ≈ 94 s: measured on this strip). The radar
+#: goes out early in row 1: row 1 passes 3.9 m from the pole, so a track still at the
+#: radar-only width (the camera has not measured it since its outage) sets off a second
+#: detour at ≈ 88 s, and an unplug during a detour holds only at its rejoin (SprayRun,
+#: "Blind is not clear"), which is not what this test pins.
 CAMERA_OUT_S = (22.0, 60.0)
-RADAR_OUT_S = (88.0, 93.0)
+RADAR_OUT_S = (81.0, 86.0)
 
 
 def _flight(folder: Path, obstacles: list[Pole | Tree], **options: object) -> Outcome:

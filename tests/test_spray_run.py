@@ -461,6 +461,54 @@ class TestSprayRun:
             truth["obstacles"]
         assert any(e["event"] == "avoid.replanned" for e in logs)
 
+    async def test_sensor_lost_mid_detour_is_held_at_the_rejoin(self, tmp_path: Path) -> None:
+        """Blind is not clear, during a detour: the radar is lost as the detour round a tree
+        starts. The detour is finished (it flies round an obstacle already known; stopping in
+        it leaves the vehicle beside the tree), the hold follows at the rejoin, the log says
+        so (``run.sensors``: hold "after the detour"), and once the radar is back the row goes
+        on. The simulator's truth: PX4 Hold only after offboard has ended, the safety radius
+        kept."""
+        cfg, field = vehicle_cfg(), small_field()
+        route = route_of(field, cfg)
+        north, east = row_point(route, 0, 16.0)
+        sim_ob = SimVehicle(speed_factor=SPEED, seed=7, home=HOME,
+                            extra_args=[f"--obstacle={north},{east},0.5"])
+        with sim_ob:
+            async with Vehicle.connect(sim_ob.url, timeout=20.0) as v:
+                avoiding = asyncio.Event()
+                run = SprayRun(v, route, cfg, field_cfg=field, time_scale=SPEED,
+                               on_avoid_start=lambda _obstacles, _start: avoiding.set())
+                await run.report_obstacle(north, east, 1.0)
+                with capture_logs() as logs:
+                    task = asyncio.create_task(run.run())
+                    async with asyncio.timeout(60.0):
+                        await avoiding.wait()
+                        run.set_blind("radar lost")
+                        # The run has no state-change event to wait on: polled.
+                        while run.state is not RunState.BLIND:  # noqa: ASYNC110
+                            await asyncio.sleep(0.02)
+                    await asyncio.sleep(0.4)  # 4 s of vehicle time held
+                    run.set_blind(None)
+                    result = await task
+            truth = await sim_ob.wait_for_async(lambda s: not s["armed"], 5.0, "disarmed")
+            modes = [(e["t"], e["mode"]) for e in sim_ob.events("mode")]
+        assert result.state is RunState.DONE, result.reason
+        assert result.rows_completed == [0, 1]
+        (detour,) = result.detours
+        assert detour.outcome == "flown"
+        (told,) = [e for e in logs if e["event"] == "run.sensors" and e["blind"]]
+        assert (told["state"], told["hold"]) == ("avoiding", "after the detour")
+        states = [e["state"] for e in logs if e["event"] == "run.state"]
+        k = states.index("avoiding")
+        assert states[k:k + 4] == ["avoiding", "mission", "blind", "mission"]
+        (hold,) = run.metrics.blind_holds
+        assert hold["outcome"] == "resumed"
+        t_off = next(t for t, m in modes if m == "OFFBOARD")
+        t_out = next(t for t, m in modes if t > t_off and m != "OFFBOARD")
+        t_hold = next(t for t, m in modes if m == "AUTO_LOITER" and t > t_off)
+        assert t_hold >= t_out  # offboard left (the rejoin) before the hold
+        assert truth["obstacles"][0]["min_distance_m"] >= run.metrics.safety_radius_m
+
     async def test_no_path_holds_and_reports(self, sim: SimVehicle) -> None:
         """An obstacle across the whole field: no detour exists → Hold in the air, reported."""
         cfg, field = vehicle_cfg(), small_field()

@@ -25,7 +25,7 @@ def _feed(est: VelocityBias, duration_s: float, bias: tuple[float, float], *,
         tau = k / RATE_HZ  # vehicle seconds
         v = speed + accel * tau
         heading = turn_rate * tau
-        if turn_rate == 0.0:
+        if abs(turn_rate) < 1e-9:  # straight: speed / turn_rate would overflow
             dist = speed * tau + 0.5 * accel * tau * tau
             p = (0.0, dist)
         elif accel == 0.0:

@@ -492,8 +492,11 @@ class SprayRun:
         than wait for the sensor."""
         if reason == self._blind and for_operator == self._blind_for_operator:
             return
+        # A detour in progress is finished first: the operator is told the hold waits for it.
+        hold = (None if reason is None else
+                "after the detour" if self._state is RunState.AVOIDING else "now")
         log.info("run.sensors", blind=reason is not None, reason=reason,
-                 for_operator=for_operator, state=self._state.value)
+                 for_operator=for_operator, state=self._state.value, hold=hold)
         self._blind = reason
         self._blind_for_operator = for_operator
         self._wake.set()
